@@ -210,6 +210,7 @@ def _train_config(args: argparse.Namespace, **fixed: Any):
         "alpha",
         "extra_requests",
         "knob_weight",
+        "rank_weight",
         "seed",
         "split_seed",
         "budget_minutes",
@@ -294,6 +295,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     if args.per_event:
         options["idm_per_step"] = False
     config = _train_config(args, budget_minutes=None)
+    shard = _shard(args.shard) if args.shard else None
     events = _read_store(args.events)
     run_benchmark(
         events,
@@ -305,8 +307,20 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         train_config=config,
         model_options=options,
         progress=not args.quiet,
+        shard=shard,
     )
     return 0
+
+
+def _shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` -> (I, N) with 0 <= I < N."""
+    try:
+        index, count = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise EditFollowerError(f"--shard must look like I/N (for example 0/2), got {text!r}") from None
+    if not 0 <= index < count:
+        raise EditFollowerError(f"--shard {text}: need 0 <= I < N")
+    return index, count
 
 
 def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
@@ -325,6 +339,7 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
     )
     g.add_argument("--extra-requests", type=int, help=f"extra psi requests per window [{d.extra_requests}]")
     g.add_argument("--knob-weight", type=float, help=f"weight of the knob term, 0 = paper's recipe [{d.knob_weight:g}]")
+    g.add_argument("--rank-weight", type=float, help=f"weight of the knob-direction hinge [{d.rank_weight:g}]")
     if single:
         g.add_argument("--seed", type=int, help=f"weights/shuffling seed [{d.seed}]")
         g.add_argument("--split-seed", type=int, help=f"grouped split seed [{d.split_seed}]")
@@ -404,6 +419,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", nargs="+", help="architectures (idm lstm lstm_idm transformer)")
     p.add_argument("--metrics", nargs="+", help="Edit_ models' psi metrics (speed acceleration jerk headway), or none")
     p.add_argument("--tables-only", action="store_true", help="only rebuild the tables from the runs in --out")
+    p.add_argument(
+        "--shard",
+        metavar="I/N",
+        help="train only every N-th run, starting at run I (0-based), so N processes can share --out",
+    )
     _add_training_flags(p, single=False)
     p.set_defaults(func=cmd_benchmark)
     return parser

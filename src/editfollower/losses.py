@@ -70,6 +70,8 @@ def batch_loss(
     mode: str = "magnitude",
     smooth: int = 1,
     knob_weight: float = 0.0,
+    rank_weight: float = 0.0,
+    rank_margin: float = 0.5,
 ) -> LossTerms:
     """Loss of one batch, with training at various psi for a conditioned model.
 
@@ -88,6 +90,10 @@ def batch_loss(
             recorded request's rollout must equal the change of requested psi (standardized units). Unlike the
             courtesy MSE it ignores the per-window offset that the leader's motion sets, and asks only that the
             knob moves behaviour by what it is turned (0: off, the paper's recipe).
+        rank_weight: weight of the direction hinge: each extra request's behaved psi must move from the recorded
+            request's in the direction the request moved, by at least ``rank_margin`` of the requested change
+            (standardized units). The knob term alone lets a model trade a few events that go the wrong way for
+            a closer fit elsewhere; the hinge costs nothing once the direction is right.
     """
     core = model.module if hasattr(model, "module") else model
     config = core.config
@@ -123,4 +129,9 @@ def batch_loss(
         turned = wanted[b:] - wanted[:b].repeat(extra_requests)
         knob = ((moved - turned) ** 2).mean()
         total = total + knob_weight * extra_requests * knob
+    if extra_requests and rank_weight:
+        moved = behaved[b:] - behaved[:b].repeat(extra_requests)
+        turned = wanted[b:] - wanted[:b].repeat(extra_requests)
+        hinge = torch.relu(rank_margin * turned.abs() - torch.sign(turned) * moved) ** 2
+        total = total + rank_weight * extra_requests * hinge.mean()
     return LossTerms(total, speed, spacing, courtesy, courtesy_extra, safety, knob)

@@ -93,7 +93,9 @@ class TrainConfig:
         a time limit is not reproducible across machines). device: ``cpu`` or ``cuda`` (under torchrun each
         rank takes ``cuda:LOCAL_RANK``). max_windows: cap on training windows (None: all; for quick runs).
         knob_weight: weight of the knob term of :func:`~editfollower.losses.batch_loss` (behaved psi must move
-        from the recorded request's rollout by what the request moved; 0 = the paper's recipe).
+        from the recorded request's rollout by what the request moved; 0 = the paper's recipe). rank_weight:
+        weight of the direction hinge of the same function (an extra request must move behaved psi at least half
+        as far as it moved the request, in its direction; 0 = off).
     """
 
     epochs: int = 40
@@ -116,6 +118,7 @@ class TrainConfig:
     device: str = "cpu"
     max_windows: int | None = None
     knob_weight: float = 10.0
+    rank_weight: float = 10.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form."""
@@ -317,6 +320,7 @@ def _loss_sums(
                 mode=config.courtesy_mode,
                 smooth=config.smooth,
                 knob_weight=config.knob_weight,
+                rank_weight=config.rank_weight,
             ).detached()
             for k in TERMS:
                 sums[k] += terms[k] * len(part)
@@ -497,6 +501,7 @@ def train(
                 mode=config.courtesy_mode,
                 smooth=config.smooth,
                 knob_weight=config.knob_weight,
+                rank_weight=config.rank_weight,
             )
             optimizer.zero_grad(set_to_none=True)
             terms.total.backward()

@@ -228,6 +228,7 @@ def run_benchmark(
     model_options: dict[str, Any] | None = None,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    shard: tuple[int, int] | None = None,
 ) -> BenchmarkResult:
     """Train and evaluate every run of :func:`plan_runs` into ``out`` and write the tables.
 
@@ -244,25 +245,31 @@ def run_benchmark(
             ``idm_per_step`` goes to ``lstm_idm`` only).
         progress: training progress bars.
         log: where the per-run progress lines go.
+        shard: (I, N): train and evaluate only runs I, I + N, I + 2N ... of the plan, so that N processes (one
+            per core) can share one ``out``; each writes the tables of what is done when it ends, and
+            ``--tables-only`` rebuilds them once all have.
     """
     start = time.perf_counter()
     out = Path(out)
     base_config = train_config or TrainConfig()
     options = dict(model_options or {})
     runs = plan_runs(models, metrics, seeds)
+    mine = runs if shard is None else runs[shard[0] :: shard[1]]
     fingerprint = dataset_fingerprint(events)
     trained = skipped = evaluated = 0
 
     def done(run_dir: Path) -> bool:
         return (run_dir / "model.pt").is_file() and (run_dir / "evaluation.json").is_file()
 
-    pending = [spec for spec in runs if not done(out / "runs" / spec.run_id)]
+    pending = [spec for spec in mine if not done(out / "runs" / spec.run_id)]
     budget_text = "no time budget" if budget_minutes is None else f"budget {budget_minutes:g} min"
     log(
         f"benchmark: {len(runs)} runs ({len(pending)} to do), {len(events)} events, {seeds} seeds, {budget_text}"
         f" -> {out}"
     )
     for i, spec in enumerate(runs, 1):
+        if spec not in mine:
+            continue
         run_dir = out / "runs" / spec.run_id
         prefix = f"[{i:{len(str(len(runs)))}d}/{len(runs)}] seed {spec.seed} {spec.label}"
         if done(run_dir):
@@ -340,6 +347,8 @@ def run_benchmark(
     records = collect_records(out)
     wanted = {spec.run_id for spec in runs}
     records = [r for r in records if r["run_id"] in wanted]
+    if len(records) < len(runs):
+        log(f"tables hold {len(records)} of {len(runs)} runs (the others are not done yet)")
     shared = {k: v for k, v in base_config.to_dict().items() if k not in PER_RUN_KEYS}
     train_seconds = sum(r["train_seconds"] or 0.0 for r in records)
     header = [
