@@ -98,8 +98,8 @@ class TrainConfig:
         as far as it moved the request, in its direction; 0 = off).
     """
 
-    epochs: int = 40
-    batch_size: int = 256
+    epochs: int = 30
+    batch_size: int = 128
     lr: float = 1e-3
     grad_clip: float = 1.0
     patience: int = 15
