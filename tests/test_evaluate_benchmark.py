@@ -15,12 +15,12 @@ from editfollower.data.split import split_events
 from editfollower.data.store import write_events
 from editfollower.discourtesy import METRICS
 from editfollower.experiments.benchmark import (
-    BUDGET_FRACTION,
     EPOCH_SECONDS,
     epoch_costs,
     plan_runs,
     rebuild_tables,
     run_benchmark,
+    water_level,
 )
 from editfollower.experiments.evaluate import (
     CONTROL_FIGURES,
@@ -217,6 +217,26 @@ def test_plan_runs_order():
     assert len(runs) == 8 and runs[4].run_id == "seed1/idm"
 
 
+def test_water_level_caps_only_what_does_not_fit():
+    assert water_level([1.0, 2.0, 3.0], 10.0) == math.inf
+    assert water_level([1.0, 2.0, 30.0], 9.0) == pytest.approx(6.0)  # 1 + 2 + 6 = 9: only the dear run is cut
+    assert water_level([5.0, 5.0, 5.0], 9.0) == pytest.approx(3.0)
+    needs = [0.4, 0.7, 2.1, 19.5, 36.0, 36.0]
+    cap = water_level(needs, 40.0)
+    assert sum(min(n, cap) for n in needs) == pytest.approx(40.0)
+
+
+def test_shards_split_the_runs_and_together_fill_the_tables(events, tmp_path):
+    out = tmp_path / "bench"
+    options = dict(seeds=1, models=["idm", "lstm_idm"], metrics=[], train_config=TINY, progress=False)
+    lines: list[str] = []
+    first = run_benchmark(events, out, shard=(0, 2), log=lines.append, **options, model_options={"hidden": 8})
+    assert first.trained == 1 and [r["run_id"] for r in first.records] == ["seed0/idm"]
+    assert any("tables hold 1 of 2 runs" in line for line in lines)
+    second = run_benchmark(events, out, shard=(1, 2), log=lines.append, **options, model_options={"hidden": 8})
+    assert second.trained == 1 and sorted(r["run_id"] for r in second.records) == ["seed0/idm", "seed0/lstm_idm"]
+
+
 def test_benchmark_end_to_end_and_resume(events, tmp_path):
     out = tmp_path / "bench"
     lines: list[str] = []
@@ -230,11 +250,8 @@ def test_benchmark_end_to_end_and_resume(events, tmp_path):
         for leaf in ("idm", "lstm_idm", "edit_lstm_idm_headway")
     }
     budgets = [spec["train_config"]["budget_minutes"] for spec in specs.values()]
-    # shared by cost per epoch: IDM is the cheapest, the Edit_ model (extra requests) the dearest
-    assert budgets[0] < budgets[1] < budgets[2] <= BUDGET_FRACTION * 3.0
-    # the first run, nothing measured yet: its prior's share of 90 % of 180 s, less one epoch of its prior
-    priors = [EPOCH_SECONDS[k] for k in [("idm", False), ("lstm_idm", False), ("lstm_idm", True)]]
-    assert budgets[0] == pytest.approx((BUDGET_FRACTION * 180 * priors[0] / sum(priors) - priors[0]) / 60, rel=1e-2)
+    # water-filling: 3 min is far more than these runs need, so none of them is capped
+    assert budgets == [None, None, None]
     assert specs["edit_lstm_idm_headway"]["model_config"]["hidden"] == 8
     assert specs["idm"]["train_config"]["split_seed"] == 0 and specs["idm"]["train_config"]["epochs"] == 1
     cost = epoch_costs(out)

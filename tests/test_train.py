@@ -19,7 +19,7 @@ import torch.distributed as dist
 
 from editfollower.checkpoint import dataset_fingerprint, load_checkpoint, read_payload
 from editfollower.errors import EditFollowerError
-from editfollower.losses import LossTerms, batch_loss, masked_mse
+from editfollower.losses import LossTerms, batch_loss, direction_hinge, masked_mse
 from editfollower.models import MODELS, ModelConfig, build_model
 from editfollower.physics import IDMParams, idm_acceleration, rollout
 from editfollower.train import RUN_FILES, TrainConfig, resolve_device, shard, train
@@ -454,3 +454,11 @@ def test_train_config_round_trips_through_its_dict():
     assert TrainConfig.from_dict(config.to_dict()) == config
     with pytest.raises(TypeError):
         TrainConfig.from_dict({**config.to_dict(), "learning_rate": 1.0})
+
+
+def test_direction_hinge_is_zero_once_behaviour_moves_the_asked_way_far_enough():
+    turned = torch.tensor([1.0, 1.0, 1.0, -2.0, -2.0, 0.0])
+    moved = torch.tensor([0.5, 2.0, -1.0, -1.0, 0.5, 0.3])
+    # margin 0.5: needs +0.5 for +1 (met exactly, exceeded), -1 for -2 (met); wrong way: (0.5 + 1)^2, (1 + 0.5)^2
+    expected = torch.tensor([0.0, 0.0, 2.25, 0.0, 2.25, 0.0])
+    assert torch.allclose(direction_hinge(moved, turned, 0.5), expected)

@@ -42,6 +42,12 @@ def safety_penalty(rollout: Rollout, mask: Tensor) -> Tensor:
     return ((close + harsh) * weight).sum() / weight.sum().clamp_min(1.0)
 
 
+def direction_hinge(moved: Tensor, turned: Tensor, margin: float = 0.5) -> Tensor:
+    """Squared shortfall of ``moved`` (change of behaved psi) below ``margin`` times ``turned`` (change of the
+    request), in the request's direction; zero once behaviour moves the right way far enough. (B,) -> (B,)."""
+    return torch.relu(margin * turned.abs() - torch.sign(turned) * moved) ** 2
+
+
 @dataclass(frozen=True)
 class LossTerms:
     """The parts of one batch's loss (scalars); ``total`` is what is minimised."""
@@ -132,6 +138,5 @@ def batch_loss(
     if extra_requests and rank_weight:
         moved = behaved[b:] - behaved[:b].repeat(extra_requests)
         turned = wanted[b:] - wanted[:b].repeat(extra_requests)
-        hinge = torch.relu(rank_margin * turned.abs() - torch.sign(turned) * moved) ** 2
-        total = total + rank_weight * extra_requests * hinge.mean()
+        total = total + rank_weight * extra_requests * direction_hinge(moved, turned, rank_margin).mean()
     return LossTerms(total, speed, spacing, courtesy, courtesy_extra, safety, knob)

@@ -16,13 +16,14 @@ Choices:
 - Seeds: run k uses ``split_seed = k`` and also ``seed = k`` for the weights, shuffling and psi requests, so the
   spread over seeds covers both the split and the initialisation (DESIGN.md, "Small data").
 - Budget: ``budget_minutes`` is the wall time of this invocation. Before each run, :data:`BUDGET_FRACTION` of
-  the time left is shared over the runs still to do in proportion to their cost per epoch (the priors of
-  :data:`EPOCH_SECONDS`, replaced by the epoch times measured in this directory as runs finish), so that every
-  run can afford about the same number of epochs: an equal share would give a Transformer a few epochs and IDM
-  hundreds. The run's share, less one epoch (training checks its budget before each epoch, so it overshoots by
-  up to one), is its TrainConfig ``budget_minutes``; what is left over (early stopping) goes to the runs after
-  it, spread over all of them so that no single run profits much. The rest of the budget covers window
-  preparation and evaluation.
+  the time left is shared over the runs still to do by water-filling on what each needs for all its epochs
+  (epochs x cost per epoch; the priors of :data:`EPOCH_SECONDS`, replaced by the epoch times measured in this
+  directory as runs finish): every run gets what it needs up to a common cap, chosen so that the shares add up
+  to the budget. Cheap runs (IDM, the LSTMs) thus train fully, and only the most expensive (the Transformers)
+  are cut when the budget is short; a proportional share would cut IDM, the anchor every model is compared
+  with, as hard as the rest. The run's share, less one epoch (training checks its budget before each epoch, so
+  it overshoots by up to one), is its TrainConfig ``budget_minutes``; what early stopping leaves over goes to
+  the runs after it. The rest of the budget covers window preparation and evaluation.
 - Resumable: a run whose ``model.pt`` and ``evaluation.json`` exist is skipped; a run with ``train_result.json``
   is only evaluated; a run killed mid-training resumes from ``last.pt`` with the config saved in its
   ``run.json`` (so changing settings between invocations changes only runs not yet started). A directory that
@@ -33,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -157,6 +159,20 @@ def epoch_costs(out: str | Path) -> Callable[[str, bool], float]:
         return measured.get(kind, EPOCH_SECONDS.get(kind, fallback) * scale)
 
     return cost
+
+
+def water_level(needs: Sequence[float], budget: float) -> float:
+    """The cap c with ``sum(min(need, c)) == budget`` (infinity when every need fits), in the units of both."""
+    if sum(needs) <= budget:
+        return math.inf
+    ordered = sorted(needs)
+    spent = 0.0
+    for i, need in enumerate(ordered):
+        level = (budget - spent) / (len(ordered) - i)  # share left for each run not yet capped
+        if need >= level:
+            return level
+        spent += need
+    return ordered[-1]
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -294,11 +310,11 @@ def run_benchmark(
             if budget_minutes is not None:
                 cost = epoch_costs(out)
                 left = 60 * budget_minutes - (time.perf_counter() - start)  # [s]
-                share = BUDGET_FRACTION * max(left, 0.0) * cost(spec.name, spec.conditioned)
-                share /= sum(cost(p.name, p.conditioned) for p in pending)
+                needs = [base_config.epochs * cost(p.name, p.conditioned) for p in pending]
+                cap = water_level(needs, BUDGET_FRACTION * max(left, 0.0))
                 epoch = cost(spec.name, spec.conditioned)
-                # less one epoch (the overshoot); a share under two epochs still trains one or two
-                run_budget = max(share - epoch, share / 2, 1e-3) / 60
+                if base_config.epochs * epoch > cap:  # capped: less one epoch (the overshoot), at least one or two
+                    run_budget = max(cap - epoch, cap / 2, 1e-3) / 60
             config = dataclasses.replace(base_config, seed=spec.seed, split_seed=spec.seed, budget_minutes=run_budget)
             write_json(spec_path, {"model_config": model_config.to_dict(), "train_config": config.to_dict()})
         if spec in pending:
