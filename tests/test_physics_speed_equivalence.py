@@ -10,6 +10,8 @@ compared in float64 (where only rounding can differ) and in float32 at ~1e-5.
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -17,7 +19,7 @@ import torch.nn.functional as F
 import editfollower.models.lstm as lstm_module
 from editfollower.models import ModelConfig, build_model
 from editfollower.models.base import bounded_acceleration
-from editfollower.physics import Rollout, reference_rollout, rollout
+from editfollower.physics import ACCEL_LIMIT, MAX_SPEED_RATIO, MIN_GAP, IDMParams, Rollout, reference_rollout, rollout
 from editfollower.windows import Normalization, WindowBatch, make_windows
 from tests.helpers import make_event
 
@@ -206,3 +208,130 @@ def test_second_backward_through_a_transformer_rollout_is_refused(windows):
     out.speed.sum().backward(retain_graph=True)
     with pytest.raises(RuntimeError, match="transformer.py: the cached attention is differentiated once"):
         out.speed.sum().backward()
+
+
+# --- lstm_idm: the fused decoder (per step) and the fused per-event IDM, where the IDM's guards act ---
+
+
+def _guard_windows(windows: WindowBatch) -> WindowBatch:
+    """The windows five times over, four copies moved to where idm_acceleration's guards act: closing in at
+    gaps below MIN_GAP (the output clamp, the gap floor, speeds reaching 0), near standstill with a leader
+    speed dipping below 0, far above v0 (the speed-ratio cap), and a leader pulling away fast (s* below s0,
+    the relu at 0)."""
+    copies = [windows.map(lambda x: x.clone()) for _ in range(5)]
+    n = len(windows)
+    closing, standstill, fast, pulling = copies[1:]
+    h = closing.history
+    h[:, :, 0] = torch.linspace(0.05, 1.5, n, dtype=h.dtype).unsqueeze(1)
+    h[:, :, 2] = h[:, :, 1] + 3.0
+    for batch, scale in ((standstill, 0.02), (fast, 1.0), (pulling, 0.5)):
+        batch.history[:, :, 1:3] *= scale
+        batch.leader_speed.mul_(scale)
+    standstill.history[:, :, 0] = torch.linspace(0.05, 1.0, n, dtype=h.dtype).unsqueeze(1)  # brakes to a stop
+    standstill.leader_speed.sub_(0.35)  # some leader speeds below 0
+    fast.history[:, :, 1:3] += 52.0
+    fast.leader_speed.add_(52.0)
+    fast.history[:, :, 0] = 120.0
+    pulling.history[:, :, 1] += 15.0
+    pulling.leader_speed.add_(15.0)
+    pulling.history[:, :, 0] = 40.0
+    for batch in copies:
+        batch.history[:, :, 3] = batch.history[:, :, 1] - batch.history[:, :, 2]
+    return WindowBatch(
+        **{
+            f.name: torch.cat([getattr(b, f.name) for b in copies])
+            for f in dataclasses.fields(WindowBatch)
+            if f.name not in ("psi", "dt")
+        },
+        psi={k: torch.cat([b.psi[k] for b in copies]) for k in windows.psi},
+        dt=windows.dt,
+    )
+
+
+def _lstm_idm(windows: WindowBatch, conditioned: bool, per_step: bool, low_v0: bool, dtype: torch.dtype):
+    model = _model("lstm_idm", conditioned, windows, dtype, hidden=8, idm_per_step=per_step)
+    if low_v0:  # v0 ~ 12 m/s, delta ~ 1.3, s0 ~ 0.15 m: the speed-ratio cap and the gap floor act without the
+        # output clamp hiding them
+        values = {"v0": 12.0, "T": 1.0, "a": 0.8, "b": 1.5, "delta": 1.3, "s0": 0.15}
+        with torch.no_grad():
+            model.param_head.bias.copy_(IDMParams.raw_from_values(values))
+    return model
+
+
+LSTM_IDM_CASES = [(c, s, v) for c in (False, True) for s in (True, False) for v in (False, True)]
+
+
+def _case_id(case: tuple[bool, bool, bool]) -> str:
+    conditioned, per_step, low_v0 = case
+    return f"{'Edit_' if conditioned else ''}lstm_idm-{'step' if per_step else 'event'}{'-low_v0' if low_v0 else ''}"
+
+
+@pytest.mark.parametrize("case", LSTM_IDM_CASES, ids=_case_id)
+def test_fused_lstm_idm_equals_reference_where_the_guards_act(case, windows, monkeypatch):
+    conditioned, per_step, low_v0 = case
+    guard = _guard_windows(windows)
+    model = _lstm_idm(guard, conditioned, per_step, low_v0, torch.float64)
+    calls = []
+    fused_begin = model.fused_begin
+    monkeypatch.setattr(model, "fused_begin", lambda *args: calls.append(1) or fused_begin(*args))
+    reference = _run(model, guard, "reference", torch.float64, monkeypatch)
+    fast = _run(model, guard, "fast", torch.float64, monkeypatch)
+    assert calls == [1]  # the fused path ran
+    out = reference[0]
+    n = len(windows)
+    # the guards do act: gap below the floor, a stop, the output clamp, a relu at 0, the speed-ratio cap
+    assert (out.gap[n : 2 * n] < MIN_GAP).any() and (out.speed == 0).any()
+    assert (out.command.abs() == ACCEL_LIMIT).any() and (out.command.abs() < ACCEL_LIMIT).all(dim=1).any()
+    with torch.no_grad():
+        v0 = model.idm_parameters(guard.history.double(), guard.psi["speed"].double()).v0
+    assert (out.speed[3 * n : 4 * n] > MAX_SPEED_RATIO * v0[3 * n : 4 * n, None]).any()
+    _compare(fast, reference, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("case", LSTM_IDM_CASES, ids=_case_id)
+def test_fused_lstm_idm_step_observation_gradient(case, windows):
+    """One fused step's backward against autograd through ``step``: the gradient with respect to all four
+    observation columns (through the LSTM input and the IDM's own gap, v, v_leader)."""
+    conditioned, per_step, low_v0 = case
+    guard = _guard_windows(windows)
+    model = _lstm_idm(guard, conditioned, per_step, low_v0, torch.float64)
+    history, psi = guard.history.double(), guard.psi["speed"].double() if conditioned else None
+    observation = history[:, -1].clone()
+    observation[::7, 1] = -0.2  # a leader speed below 0
+    observation[3::11, 2] = -0.1  # a recorded follower speed below 0
+    observation[5::13, :3] = torch.tensor([0.05, 0.1, 0.0])  # stopped at a gap below MIN_GAP
+    d_command = torch.randn(len(observation), generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    step = model.fused_begin(history, psi, 1)
+    with torch.no_grad():
+        command = step.forward(0, observation)
+    d_observation = step.backward(0, d_command)
+    x = observation.clone().requires_grad_()
+    reference, _ = model.step(model.begin(history, psi), x)
+    (reference * d_command).sum().backward()
+    torch.testing.assert_close(command, reference.detach(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(d_observation, x.grad, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("per_step", [True, False])
+def test_fused_lstm_idm_float32_default_size_and_no_grad(per_step, windows, monkeypatch):
+    guard = _guard_windows(windows)
+    model = _model("lstm_idm", True, guard, torch.float32, idm_per_step=per_step)  # default sizes
+    reference = _run(model, guard, "reference", torch.float32, monkeypatch)
+    fast = _run(model, guard, "fast", torch.float32, monkeypatch)
+    _compare(fast, reference, rtol=1e-5, atol=1e-4)
+    with torch.no_grad():  # evaluation keeps nothing for a backward; same numbers
+        out = rollout(model, guard.history, guard.leader_speed, guard.dt, guard.psi["speed"])
+    for field in ("speed", "gap", "acceleration", "command"):
+        assert torch.equal(getattr(out, field), getattr(fast[0], field))
+
+
+@pytest.mark.parametrize("name", ["lstm", "lstm_idm"])
+@pytest.mark.parametrize("conditioned", [False, True])
+def test_fused_gradients_do_not_share_memory(name, conditioned, windows):
+    """bias_ih and bias_hh get the same gradient; as one tensor, an in-place update of one .grad (gradient
+    clipping) would change the other too (the fused lstm decoder did that until this test)."""
+    model = _model(name, conditioned, windows, torch.float32, hidden=8)
+    psi = windows.psi["speed"] if conditioned else None
+    rollout(model, windows.history, windows.leader_speed, windows.dt, psi).speed.sum().backward()
+    pointers = [p.grad.data_ptr() for p in model.parameters()]
+    assert len(set(pointers)) == len(pointers)

@@ -206,7 +206,9 @@ class _FusedDecoder:
         d_w_in, d_w_hh, d_w_head_h, d_bias, d_w2, d_b2 = self.grads
         g = 4 * self.d
         d_w1 = torch.cat([d_w_head_h, d_w_in[g:]], dim=1)  # head weight columns: [h, x]
-        return (self.lam_h, self.lam_c, d_w_in[:g], d_w_hh, d_bias[:g], d_bias[:g], d_w1, d_bias[g:], d_w2, d_b2)
+        # bias_ih and bias_hh get equal gradients, but in separate memory: clip_grad_norm_ scales each in place
+        d_b = d_bias[:g]
+        return (self.lam_h, self.lam_c, d_w_in[:g], d_w_hh, d_b, d_b.clone(), d_w1, d_bias[g:], d_w2, d_b2)
 
 
 def history_lstm(config: ModelConfig, n_inputs: int) -> nn.LSTM:
