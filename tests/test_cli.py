@@ -1,5 +1,7 @@
 """The command line: extract, info, datasets, pipeline; errors as one line and exit status 2."""
 
+import json
+
 import pytest
 
 from editfollower.cli import main, parse_options
@@ -59,8 +61,8 @@ def test_datasets_lists_the_bundled_data(capsys):
     assert "fhwa" in out and "188 files" in out and "Apache-2.0" in out
 
 
-def test_pipeline_writes_every_file(tmp_path, capsys):
-    assert main(["pipeline", "--out", str(tmp_path / "run"), "-q"]) == 0
+def test_pipeline_data_stages_write_every_file(tmp_path, capsys):
+    assert main(["pipeline", "--out", str(tmp_path / "run"), "-q", "--data-only"]) == 0
     for name in ("events.parquet", "labels.csv", "summary.txt", "summary.png"):
         assert (tmp_path / "run" / name).stat().st_size > 0
     import pandas as pd
@@ -72,3 +74,42 @@ def test_pipeline_writes_every_file(tmp_path, capsys):
     assert labels["psi_speed"].quantile(0.95) == pytest.approx(0.166, abs=0.002)
     assert labels["psi_acceleration"].quantile([0.05, 0.95]).tolist() == pytest.approx([0.42, 1.23], abs=0.01)
     assert labels["psi_jerk"].quantile([0.05, 0.95]).tolist() == pytest.approx([0.78, 1.29], abs=0.01)
+
+
+def test_the_whole_pipeline_ends_with_a_report(tmp_path, capsys):
+    """Every stage of the main command, with tiny models (the real one trains for minutes)."""
+    from editfollower import cli
+    from editfollower.pipeline import DEFAULT_BUDGET_MINUTES, run_pipeline
+    from editfollower.train import TrainConfig
+
+    assert cli.DEFAULT_PIPELINE_BUDGET == DEFAULT_BUDGET_MINUTES
+    out = tmp_path / "run"
+    tiny = TrainConfig(epochs=1, batch_size=64, max_windows=64)
+    files = run_pipeline(out, progress=False, workers=1, train_config=tiny, model_options={"hidden": 8})
+    printed = capsys.readouterr().out
+    assert f"Report: {out / 'report.html'}" in printed
+    assert len(list((out / "benchmark" / "runs" / "seed0").glob("*/evaluation.json"))) == 16
+    assert (out / "benchmark" / "table_accuracy.md").is_file()
+    summary = (out / "controllability" / "summary.csv").read_text().splitlines()
+    assert len(summary) == 1 + 12  # a header and the twelve Edit_ models
+    html = files["report"].read_text()
+    assert html.count("<img") >= 3 and "Spacing MSE" in html and "manifest" not in files
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert [s["name"] for s in manifest["steps"]] == [
+        "extract",
+        "label",
+        "summary",
+        "train and evaluate",
+        "controllability",
+        "report",
+    ]
+
+
+def test_controllability_and_report_commands_refuse_bad_input(tmp_path, capsys):
+    assert main(["controllability", str(tmp_path / "nowhere.pt"), "bundled", "--out", str(tmp_path / "c")]) == 2
+    assert "nowhere.pt: no such checkpoint" in capsys.readouterr().err
+    (tmp_path / "x.pt").write_bytes(b"x")
+    assert main(["controllability", str(tmp_path / "x.pt"), "bundled", "--out", "c", "--factors", "1"]) == 2
+    assert "at least two positive numbers" in capsys.readouterr().err
+    assert main(["report", str(tmp_path / "empty"), "-o", str(tmp_path / "r.html")]) == 2
+    assert "empty" in capsys.readouterr().err and not (tmp_path / "r.html").exists()

@@ -108,3 +108,16 @@ def test_split_is_stable_when_another_recording_grows():
 def test_bad_fractions():
     with pytest.raises(ValueError, match="fractions"):
         assign_splits(_events(), fractions=(0.5, 0.5, 0.5))
+
+
+def test_atomic_write_gives_a_normal_file_mode(tmp_path):
+    import os
+
+    from editfollower.files import atomic_write
+
+    old = os.umask(0o022)
+    try:
+        path = atomic_write(tmp_path / "out.txt", lambda tmp: tmp.write_text("x"))
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o644 and path.read_text() == "x"

@@ -162,11 +162,61 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_PIPELINE_BUDGET = 9.0  # [min] training time of the main command (editfollower.pipeline keeps the same)
+
+
 def cmd_pipeline(args: argparse.Namespace) -> int:
-    """The main job on the bundled real data: extract, label, summarize."""
+    """The main job on the bundled real data: extract, label, summarize, train, evaluate, controllability, report."""
     from editfollower.pipeline import run_pipeline
 
-    run_pipeline(Path(args.out), seed=args.seed, progress=not args.quiet)
+    if args.budget_minutes <= 0:
+        raise EditFollowerError(f"--budget-minutes must be positive, got {args.budget_minutes:g}")
+    run_pipeline(
+        Path(args.out),
+        seed=args.seed,
+        progress=not args.quiet,
+        budget_minutes=args.budget_minutes,
+        workers=args.workers,
+        train=not args.data_only,
+    )
+    return 0
+
+
+def _factors(text: str) -> tuple[float, ...]:
+    """``"0.5,1,1.5"`` -> (0.5, 1.0, 1.5): positive psi multipliers."""
+    try:
+        factors = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise EditFollowerError(f"--factors must be numbers separated by commas, got {text!r}") from None
+    if len(factors) < 2 or any(not f > 0 for f in factors):
+        raise EditFollowerError(f"--factors needs at least two positive numbers, got {text!r}")
+    return factors
+
+
+def cmd_controllability(args: argparse.Namespace) -> int:
+    """Scale every test event's psi by each factor, generate, measure; numbers and figures into --out."""
+    from editfollower.experiments.controllability import format_summary, run_controllability
+
+    factors = _factors(args.factors)
+    for checkpoint in args.checkpoint:
+        if not Path(checkpoint).exists():
+            raise EditFollowerError(f"{checkpoint}: no such checkpoint file or directory")
+    events = _read_store(args.events)
+    result = run_controllability(
+        [Path(c) for c in args.checkpoint], events, Path(args.out), factors=factors, split=args.split
+    )
+    print(format_summary(result))
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """One self-contained HTML report (and Markdown) of a run directory."""
+    from editfollower.experiments.report import build_report
+
+    html = Path(args.output) if args.output else Path(args.run_dir) / "report.html"
+    markdown = Path(args.markdown) if args.markdown else html.with_suffix(".md")
+    build_report(Path(args.run_dir), html, markdown)
+    print(f"report: {html}\nmarkdown: {markdown}")
     return 0
 
 
@@ -389,8 +439,34 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("pipeline", help="the main job on the bundled FHWA data")
     p.add_argument("--out", default="runs/fhwa", help="output directory (runs/fhwa)")
     p.add_argument("--seed", type=int, default=0, help="split seed (0)")
+    p.add_argument(
+        "--budget-minutes",
+        type=float,
+        default=DEFAULT_PIPELINE_BUDGET,
+        help=f"training wall time for all 16 models [{DEFAULT_PIPELINE_BUDGET:g}]",
+    )
+    p.add_argument("--workers", type=int, help="training processes (one per core, at most 2)")
+    p.add_argument("--data-only", action="store_true", help="stop after extract, label and summary")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_pipeline)
+
+    p = sub.add_parser("controllability", help="psi sweep of Edit_ checkpoints: numbers and figures")
+    p.add_argument(
+        "checkpoint",
+        nargs="+",
+        help="Edit_ checkpoint(s) (.pt), or a directory: every Edit_ model.pt under it (e.g. a benchmark's runs/seed0)",
+    )
+    p.add_argument("events", help="event store (.parquet) or 'bundled' (FHWA)")
+    p.add_argument("--out", required=True, help="output directory for the JSON/CSV and the figures")
+    p.add_argument("--factors", default="0.5,0.75,1,1.25,1.5", help="psi multipliers (0.5,0.75,1,1.25,1.5)")
+    p.add_argument("--split", default="test", help="events of this split of each checkpoint's split seed (test)")
+    p.set_defaults(func=cmd_controllability)
+
+    p = sub.add_parser("report", help="one self-contained HTML report (and Markdown) of a run directory")
+    p.add_argument("run_dir", help="a pipeline run directory (e.g. runs/fhwa)")
+    p.add_argument("-o", "--output", help="HTML file (RUN_DIR/report.html)")
+    p.add_argument("--markdown", help="Markdown file (the HTML's name with .md)")
+    p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("train", help="train one model on an event store")
     p.add_argument("events", help="event store (.parquet, from `editfollower extract`) or 'bundled' (FHWA)")

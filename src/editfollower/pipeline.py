@@ -1,30 +1,158 @@
 """The main job: the whole pipeline on the bundled real data (FHWA pairs), one command.
 
-For now: extract the events, label them with every discourtesy metric, print and plot a summary. Later stages
-(training, evaluation, controllability, report) append to the same run directory.
+Stages, each writing into one run directory:
+
+1. extract the car-following events (``events.parquet``);
+2. label them with every discourtesy metric (``labels.csv``);
+3. summarise the data set (``summary.txt``, ``summary.png``);
+4. train and evaluate IDM, the three baselines and the twelve ``Edit_`` models on one grouped split, with a short
+   time budget shared out by the benchmark (``benchmark/``: checkpoints, evaluations, the paper's tables); the
+   runs go to one worker process per core;
+5. controllability of every ``Edit_`` model: the psi sweep, its numbers and figures (``controllability/``);
+6. the report: one self-contained HTML file and its Markdown twin (``report.html``, ``report.md``).
+
+``manifest.json`` records the command, versions, settings and the time of every stage. A second invocation
+with the same ``--out`` reuses the finished training runs (the benchmark resumes) and redoes the rest.
 """
 
 from __future__ import annotations
 
+import datetime as dt
+import json
+import os
+import platform
+import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
 from editfollower import __version__
 from editfollower.bundled import bundled
 from editfollower.data import Criteria, load_events
 from editfollower.data.split import assign_splits
-from editfollower.data.store import write_events
+from editfollower.data.store import read_events, write_events
 from editfollower.files import atomic_write
 from editfollower.summary import format_summary, plot_summary, summarize
 
+#: Training wall time of the pipeline [min]: the README's main command must finish in 15 min on two cores.
+DEFAULT_BUDGET_MINUTES = 9.0
+STAGES = 6
 
-def run_pipeline(out: Path, seed: int = 0, progress: bool = True) -> dict[str, Path]:
-    """Run every stage on the bundled FHWA data into ``out``; returns the files written by name."""
+
+def default_workers() -> int:
+    """Training processes: one per core, at most two (the benchmark of one seed has little more to share)."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def _train_shard(
+    events_path: str,
+    out: str,
+    budget_minutes: float,
+    seed: int,
+    shard: tuple[int, int],
+    train_config: Any = None,
+    model_options: dict[str, Any] | None = None,
+) -> int:
+    """One worker process: its share of the benchmark runs, with one torch thread."""
+    import torch
+
+    from editfollower.experiments.benchmark import run_benchmark
+
+    torch.set_num_threads(1)
+    events = read_events(events_path)
+    tag = f"[worker {shard[0] + 1}/{shard[1]}]"
+    result = run_benchmark(
+        events,
+        out,
+        seeds=1,
+        budget_minutes=budget_minutes,
+        progress=False,
+        log=lambda line: print(f"      {tag} {line}", flush=True),
+        shard=shard,
+        first_seed=seed,
+        train_config=train_config,
+        model_options=model_options,
+    )
+    return result.trained
+
+
+class _Manifest:
+    """``manifest.json``: the command, versions, settings and stage times, rewritten after every stage."""
+
+    def __init__(self, out: Path, settings: dict[str, Any]) -> None:
+        import numpy
+        import torch
+
+        self.path = out / "manifest.json"
+        self.data: dict[str, Any] = {
+            "commands": [" ".join(["editfollower", *sys.argv[1:]]) if _called_from_cli() else "run_pipeline()"],
+            "versions": {
+                "editfollower": __version__,
+                "torch": torch.__version__,
+                "numpy": numpy.__version__,
+                "python": platform.python_version(),
+                "platform": platform.platform(),
+            },
+            "settings": settings,
+            "started": _now(),
+            "steps": [],
+        }
+
+    def step(self, name: str, seconds: float) -> None:
+        self.data["steps"].append({"name": name, "seconds": round(seconds, 2)})
+        self.data["finished"] = _now()
+        text = json.dumps(self.data, indent=2)
+        atomic_write(self.path, lambda tmp: tmp.write_text(text + "\n"), ".json")
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _called_from_cli() -> bool:
+    return Path(sys.argv[0]).name == "editfollower" or (len(sys.argv) > 1 and sys.argv[1] == "pipeline")
+
+
+def run_pipeline(
+    out: Path,
+    seed: int = 0,
+    progress: bool = True,
+    budget_minutes: float = DEFAULT_BUDGET_MINUTES,
+    workers: int | None = None,
+    train: bool = True,
+    train_config: Any = None,
+    model_options: dict[str, Any] | None = None,
+) -> dict[str, Path]:
+    """Run every stage on the bundled FHWA data into ``out``; returns the files written by name.
+
+    Args:
+        out: run directory (created; an existing one is resumed: finished training runs are kept).
+        seed: grouped split seed (also the weights' seed).
+        progress: progress bars.
+        budget_minutes: training wall time [min] for all sixteen models together.
+        workers: training processes (default: one per core, at most two).
+        train: False stops after the summary (stages 1-3).
+        train_config: a :class:`~editfollower.train.TrainConfig` for every run (default: its defaults).
+        model_options: extra ModelConfig fields for every model (e.g. ``{"hidden": 8}`` for a quick check).
+    """
     start = time.perf_counter()
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    workers = workers or default_workers()
+    manifest = _Manifest(out, {"seed": seed, "budget_minutes": budget_minutes, "workers": workers})
+    stages = STAGES if train else 3
+    clock = time.perf_counter()
+
+    def stage_done(name: str) -> None:
+        nonlocal clock
+        manifest.step(name, time.perf_counter() - clock)
+        clock = time.perf_counter()
+
     dataset = bundled("fhwa")
     criteria = Criteria()
-    print(f"[1/3] extract {dataset.name}: {dataset.description}")
+    print(f"[1/{stages}] extract {dataset.name}: {dataset.description}")
     events = load_events(dataset.source, dataset.path, criteria, progress=progress)
     files = {"events": out / "events.parquet"}
     write_events(
@@ -38,8 +166,9 @@ def run_pipeline(out: Path, seed: int = 0, progress: bool = True) -> dict[str, P
         },
     )
     print(f"      {len(events)} events -> {files['events']}")
+    stage_done("extract")
 
-    print("[2/3] label: discourtesy psi per event and metric")
+    print(f"[2/{stages}] label: discourtesy psi per event and metric")
     summary = summarize(events, seed=seed)
     labels = summary.labels.copy()
     labels.insert(1, "split", assign_splits(events, seed))
@@ -47,12 +176,86 @@ def run_pipeline(out: Path, seed: int = 0, progress: bool = True) -> dict[str, P
     files["labels"] = out / "labels.csv"
     atomic_write(files["labels"], lambda tmp: labels.to_csv(tmp, index=False), ".csv")
     print(f"      -> {files['labels']}")
+    stage_done("label")
 
-    print("[3/3] summary")
+    print(f"[3/{stages}] summary")
     text = format_summary(summary, title=f"Bundled {dataset.name} data: {len(events)} events (split seed {seed})")
     print(text)
     files["summary"] = out / "summary.txt"
     atomic_write(files["summary"], lambda tmp: tmp.write_text(text + "\n"), ".txt")
     files["figure"] = plot_summary(summary, out / "summary.png", title=f"Bundled {dataset.name} car-following events")
-    print(f"\ndone in {time.perf_counter() - start:.1f} s; summary: {files['summary']}, figure: {files['figure']}")
+    stage_done("summary")
+    if not train:
+        print(f"\ndone in {time.perf_counter() - start:.1f} s; summary: {files['summary']}, figure: {files['figure']}")
+        return files
+
+    files.update(
+        _train_and_evaluate(
+            out, files["events"], events, seed, budget_minutes, workers, stages, train_config, model_options
+        )
+    )
+    stage_done("train and evaluate")
+
+    from editfollower.experiments.controllability import format_summary as format_control
+    from editfollower.experiments.controllability import run_controllability
+
+    print(f"[5/{stages}] controllability: every Edit_ model, psi x 0.5 ... 1.5 on the test events")
+    control = run_controllability([out / "benchmark" / "runs" / f"seed{seed}"], events, out / "controllability")
+    print(format_control(control))
+    files["controllability"] = out / "controllability"
+    stage_done("controllability")
+
+    from editfollower.experiments.report import build_report
+
+    print(f"[6/{stages}] report")
+    stage_done("report")  # the report shows the stage times, so this one is recorded before it is built
+    report = build_report(out, out / "report.html", out / "report.md")
+    files["report"] = Path(getattr(report, "html", out / "report.html"))
+    print(f"\ndone in {(time.perf_counter() - start) / 60:.1f} min. Report: {files['report']}")
     return files
+
+
+def _train_and_evaluate(
+    out: Path,
+    events_path: Path,
+    events: list,
+    seed: int,
+    budget_minutes: float,
+    workers: int,
+    stages: int,
+    train_config: Any = None,
+    model_options: dict[str, Any] | None = None,
+) -> dict[str, Path]:
+    """Stage 4: the benchmark of one seed, its runs split over ``workers`` processes, then its tables."""
+    from editfollower.experiments.benchmark import run_benchmark
+
+    bench = out / "benchmark"
+    print(
+        f"[4/{stages}] train and evaluate IDM, LSTM, LSTM_IDM, Transformer and their Edit_ models (16 runs), "
+        f"{budget_minutes:g} min budget, {workers} worker process{'es' if workers > 1 else ''}"
+    )
+    extra = (train_config, model_options)
+    if workers == 1:
+        _train_shard(str(events_path), str(bench), budget_minutes, seed, (0, 1), *extra)
+    else:
+        # spawn, not fork: torch's thread pools do not survive a fork
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            jobs = [
+                pool.submit(_train_shard, str(events_path), str(bench), budget_minutes, seed, (i, workers), *extra)
+                for i in range(workers)
+            ]
+            for job in jobs:
+                job.result()
+    # every run is done: this pass only collects them and writes the tables with the full header
+    result = run_benchmark(
+        events,
+        bench,
+        seeds=1,
+        progress=False,
+        log=lambda line: None,
+        first_seed=seed,
+        train_config=train_config,
+        model_options=model_options,
+    )
+    print(f"      tables: {result.files['benchmark_md']}")
+    return {"benchmark": bench}

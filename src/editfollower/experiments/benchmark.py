@@ -122,14 +122,15 @@ def check_names(models: Sequence[str], metrics: Sequence[str]) -> None:
         raise EditFollowerError(f"unknown psi metric {unknown[0]!r}; metrics: {', '.join(METRICS)}")
 
 
-def plan_runs(models: Sequence[str], metrics: Sequence[str], seeds: int) -> list[RunSpec]:
-    """Every run, seed by seed: the baselines (table order), then the Edit_ models metric by metric."""
+def plan_runs(models: Sequence[str], metrics: Sequence[str], seeds: int, first_seed: int = 0) -> list[RunSpec]:
+    """Every run, seed by seed (``first_seed`` ... ``first_seed + seeds - 1``): the baselines (table order), then
+    the Edit_ models metric by metric."""
     check_names(models, metrics)
     if seeds < 1:
         raise EditFollowerError(f"--seeds must be at least 1, got {seeds}")
     ordered = [m for m in MODEL_NAMES if m in models] + [m for m in models if m not in MODEL_NAMES]
     runs = []
-    for seed in range(seeds):
+    for seed in range(first_seed, first_seed + seeds):
         runs += [RunSpec(name, None, seed) for name in ordered]
         for metric in [m for m in METRICS if m in metrics]:
             runs += [RunSpec(name, metric, seed) for name in ordered if name not in BASELINE_ONLY]
@@ -245,13 +246,14 @@ def run_benchmark(
     progress: bool = True,
     log: Callable[[str], None] = print,
     shard: tuple[int, int] | None = None,
+    first_seed: int = 0,
 ) -> BenchmarkResult:
     """Train and evaluate every run of :func:`plan_runs` into ``out`` and write the tables.
 
     Args:
         events: every event (the grouped split of each seed picks train/val/test).
         out: benchmark directory (see the module docstring); an existing one is resumed.
-        seeds: K; split seeds 0 .. K-1.
+        seeds: K; split seeds ``first_seed`` ... ``first_seed + K - 1`` (0 ... K-1 by default).
         models: architectures (``idm``, ``lstm``, ``lstm_idm``, ``transformer``); each trains as a baseline and,
             except ``idm``, as an Edit_ model for every metric.
         metrics: psi metrics of the Edit_ models.
@@ -269,7 +271,7 @@ def run_benchmark(
     out = Path(out)
     base_config = train_config or TrainConfig()
     options = dict(model_options or {})
-    runs = plan_runs(models, metrics, seeds)
+    runs = plan_runs(models, metrics, seeds, first_seed)
     mine = runs if shard is None else runs[shard[0] :: shard[1]]
     fingerprint = dataset_fingerprint(events)
     trained = skipped = evaluated = 0

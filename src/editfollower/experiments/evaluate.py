@@ -103,6 +103,29 @@ def history_psi(windows: WindowBatch, metric: str, fallback: float, mode: str = 
     return psi.to(windows.speed.dtype)
 
 
+def evaluation_windows(checkpoint: Checkpoint, events: Sequence[Event], split: str) -> tuple[list[Event], WindowBatch]:
+    """The events of ``split`` (the checkpoint's split seed) and their evaluation windows: each event's first
+    history + horizon, with the checkpoint's window settings (what every evaluation and sweep runs on)."""
+    tc = checkpoint.train_config
+    seed = int(tc.get("split_seed", 0))
+    chosen = select_split(events, split, seed)
+    if not chosen:
+        raise DataError(f"the {split} split (seed {seed}) of these {len(events)} events is empty")
+    try:
+        windows = make_windows(
+            chosen,
+            hz=tc.get("hz", HZ),
+            history_s=tc.get("history_s", HISTORY_S),
+            horizon_s=tc.get("horizon_s", HORIZON_S),
+            stride_s=None,
+            mode=tc.get("courtesy_mode", "magnitude"),
+            smooth=int(tc.get("smooth", 1)),
+        )
+    except ValueError as error:
+        raise DataError(f"no evaluation window in the {split} split: {error}") from None
+    return chosen, windows
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path | Checkpoint,
     events: Sequence[Event],
@@ -128,21 +151,7 @@ def evaluate_checkpoint(
     tc = ckpt.train_config
     split_seed = int(tc.get("split_seed", 0))
     mode, smooth = tc.get("courtesy_mode", "magnitude"), int(tc.get("smooth", 1))
-    chosen = select_split(events, split, split_seed)
-    if not chosen:
-        raise DataError(f"the {split} split (seed {split_seed}) of these {len(events)} events is empty")
-    try:
-        windows = make_windows(
-            chosen,
-            hz=tc.get("hz", HZ),
-            history_s=tc.get("history_s", HISTORY_S),
-            horizon_s=tc.get("horizon_s", HORIZON_S),
-            stride_s=None,
-            mode=mode,
-            smooth=smooth,
-        )
-    except ValueError as error:
-        raise DataError(f"no evaluation window in the {split} split: {error}") from None
+    chosen, windows = evaluation_windows(ckpt, events, split)
     model, config = ckpt.model, ckpt.config
     metric = config.metric if config.conditioned else None
     torch.manual_seed(0)  # nothing should draw at eval time; this makes sure a stray dropout cannot vary
