@@ -113,3 +113,26 @@ def test_controllability_and_report_commands_refuse_bad_input(tmp_path, capsys):
     assert "at least two positive numbers" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "empty"), "-o", str(tmp_path / "r.html")]) == 2
     assert "empty" in capsys.readouterr().err and not (tmp_path / "r.html").exists()
+
+
+def test_simulate_writes_trajectories_for_each_psi(tmp_path, capsys):
+    from editfollower.checkpoint import checkpoint_payload, save_checkpoint
+    from editfollower.models import ModelConfig, build_model
+    from editfollower.synthetic import idm_population
+    from editfollower.train import TrainConfig
+    from editfollower.windows import Normalization, make_windows
+
+    events, _ = idm_population(8, duration_s=16.0, seed=3)
+    model = build_model(
+        ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8), Normalization.fit(make_windows(events))
+    )
+    path = save_checkpoint(tmp_path / "m.pt", checkpoint_payload(model.eval(), TrainConfig().to_dict(), "test"))
+    out = tmp_path / "sim"
+    assert main(["simulate", str(path), "--lead", "cut-in", "--out", str(out)]) == 0
+    import pandas as pd
+
+    frame = pd.read_parquet(out / "trajectories.parquet")
+    assert sorted(frame["psi_factor"].unique()) == [0.5, 1.0, 1.5]  # the default factors of an Edit_ model
+    assert (frame["gap_m"].dropna() > 0).all() and (out / "trajectories.png").stat().st_size > 10_000
+    assert main(["simulate", str(path), "--lead", "warp", "--out", str(out)]) == 2
+    assert "unknown lead profile 'warp'" in capsys.readouterr().err

@@ -209,6 +209,27 @@ def cmd_controllability(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """A checkpoint as the ACC behind a lead profile, at several psi; trajectories and plots into --out."""
+    from editfollower.checkpoint import load_checkpoint
+    from editfollower.sim.simulate import format_summary, simulate_command
+
+    conditioned = load_checkpoint(args.checkpoint).config.conditioned  # a bad checkpoint fails here, clearly
+    factors = _factors(args.psi) if args.psi else ((0.5, 1.0, 1.5) if conditioned else None)
+    paths = simulate_command(
+        args.checkpoint,
+        args.lead,
+        factors,
+        args.out,
+        platoon=args.platoon,
+        safety=not args.no_safety,
+        read_events=_read_store,
+    )
+    print(format_summary(json.loads(Path(paths["summary"]).read_text())))
+    print(f"\ntrajectories: {paths['trajectories']}")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     """One self-contained HTML report (and Markdown) of a run directory."""
     from editfollower.experiments.report import build_report
@@ -461,6 +482,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--factors", default="0.5,0.75,1,1.25,1.5", help="psi multipliers (0.5,0.75,1,1.25,1.5)")
     p.add_argument("--split", default="test", help="events of this split of each checkpoint's split seed (test)")
     p.set_defaults(func=cmd_controllability)
+
+    p = sub.add_parser("simulate", help="a checkpoint as the ACC behind a lead profile, at several psi")
+    p.add_argument("checkpoint", help="a trained checkpoint (model.pt)")
+    p.add_argument(
+        "--lead",
+        default="sine",
+        help="constant, sine, stop-and-go, brake, cut-in (options as sine:mean=20,amplitude=5), "
+        "or event:STORE#EVENT_ID for a recorded leader (sine)",
+    )
+    p.add_argument("--psi", help="psi factors of the training median, e.g. 0.5,1,1.5 (Edit_ models; default 0.5,1,1.5)")
+    p.add_argument("--platoon", type=int, default=1, help="followers per psi, each behind the one ahead (1)")
+    p.add_argument("--no-safety", action="store_true", help="switch the safety filter off (for studies only)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("report", help="one self-contained HTML report (and Markdown) of a run directory")
     p.add_argument("run_dir", help="a pipeline run directory (e.g. runs/fhwa)")

@@ -1,0 +1,543 @@
+"""``Follower``: a trained checkpoint as an ACC controller with a discourtesy knob and a safety filter.
+
+The controller sees, at every step of the model's rate ``dt`` (1 / the training ``hz``), the gap to its leader
+[m], its own speed and the leader's speed [m/s], and returns an acceleration command [m/s^2]. It drives the
+model through the model's own :class:`~editfollower.physics.Policy` methods (``begin`` over a history, ``step``
+per observation), exactly as training's closed loop does; the vehicle dynamics are not here (the simulator uses
+:mod:`editfollower.physics`). N vehicles are controlled at once: every argument is a scalar or an array of
+shape (N,), and scalars in give a scalar out.
+
+Choices where the task left room (each also documented where it is implemented):
+
+- **Start**: ``reset(history=None)`` begins the model at the first ``step`` from a *steady* history, H copies of
+  that first observation (as if the vehicles had held that state for the whole history, H = the training
+  ``history_s``); pass a recorded ``history`` to start from real context instead.
+- **Long runs** (the transformer's KV cache and positions cover the history plus the decoded steps; every model
+  was trained on horizons of ``horizon_s``): the follower keeps a rolling window of its last H observations and
+  re-begins the model from it every ``refresh_s`` (default: the training horizon, 11 s = 110 steps), so every
+  model runs within the length it was trained on, and the transformer never passes its position table. A
+  change of discourtesy re-begins the model at the next step too (psi conditions the encoder). A re-begin
+  swaps the decoder's state for the encoder's, so the command may step slightly there (measured on a tiny
+  trained Edit_LSTM_IDM behind a sine leader: largest jerk 0.74 m/s^3 with re-begins, 0.14 without, gaps
+  within 0.03 m); ``refresh_s=math.inf`` keeps an LSTM's state instead, beyond the horizon it was trained on.
+- **Baselines** have no knob: ``set_discourtesy`` on one raises :class:`~editfollower.errors.EditFollowerError`.
+
+Safety filter (:class:`SafetyFilter`, on by default, :class:`SafetyConfig` for its numbers), applied to the
+model's command in this order:
+
+1. acceleration bounds ``[-max_braking, max_acceleration]``;
+2. jerk bound ``|a_t - a_(t-1)| <= max_jerk * dt`` (comfort; it never holds back braking that 3 asks for);
+3. safe speed (Gipps-type): the speed the command reaches at the next step must let the follower stop behind a
+   leader that brakes at ``leader_max_braking`` from now on, braking itself from the next step (a reaction time
+   of one step), with ``standstill_gap`` to spare. See :func:`safe_speed`. If even full braking cannot reach
+   that speed (the state handed in was already unsafe, e.g. a cut-in), the command is ``-max_braking``.
+
+Invariant (tested): starting from a state that satisfies 3, with the leader's deceleration at most
+``leader_max_braking``, the gap never falls below ``standstill_gap``, whatever the model commands. The filter
+counts its interventions per vehicle and constraint (:attr:`Follower.interventions`).
+
+The bound is a last line of defence, not a following policy: with the ego braking as hard as the leader (the
+defaults, 8 m/s^2 each) the worst case needs little more than ``v dt + standstill_gap`` (about 4 m at 30 m/s).
+A smaller ``max_braking`` than ``leader_max_braking`` (a wet road, a heavy vehicle) asks for
+``v^2 / (2 b) - v_leader^2 / (2 B)`` more.
+
+Invalid input (NaN or infinite values, a negative gap or speed, mismatched shapes) raises
+:class:`ObservationError`, a ``ValueError`` and an :class:`~editfollower.errors.EditFollowerError`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from editfollower.checkpoint import Checkpoint, load_checkpoint
+from editfollower.errors import DataError, EditFollowerError
+from editfollower.models import CarFollowingModel
+from editfollower.physics import ACCEL_LIMIT
+from editfollower.types import N_STATE_FEATURES, Feature
+from editfollower.windows import HISTORY_S, HORIZON_S, HZ
+
+#: Constraint names of :attr:`SafetyFilter.counts`, in the order the filter applies them.
+CONSTRAINTS: tuple[str, ...] = ("acceleration", "jerk", "safe_speed", "infeasible")
+ROUNDING = 1e-6  # [m/s^2] a safe-speed bound this far below -max_braking still counts as feasible
+
+
+class ObservationError(DataError):
+    """An observation the controller cannot act on (NaN, infinite, negative gap or speed, wrong shape)."""
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Numbers of the safety filter.
+
+    Attributes:
+        max_acceleration: upper bound of the command [m/s^2].
+        max_braking: the ego's own maximum braking, the command's lower bound is ``-max_braking`` [m/s^2]
+            (at most the physics' :data:`~editfollower.physics.ACCEL_LIMIT`, what the vehicle can do).
+        max_jerk: bound on the change of the command per second [m/s^3] (``inf``: none).
+        leader_max_braking: the leader's deceleration the safe speed guards against [m/s^2].
+        standstill_gap: gap the follower keeps in reserve after a worst-case stop [m].
+    """
+
+    max_acceleration: float = 3.0
+    max_braking: float = 8.0
+    max_jerk: float = 10.0
+    leader_max_braking: float = 8.0
+    standstill_gap: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("max_acceleration", "max_braking", "max_jerk", "leader_max_braking"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise EditFollowerError(f"safety filter: {name} must be positive, got {value}")
+        if self.max_braking > ACCEL_LIMIT:
+            raise EditFollowerError(
+                f"safety filter: max_braking {self.max_braking} exceeds the vehicle's limit {ACCEL_LIMIT} m/s^2"
+            )
+        if not (self.standstill_gap >= 0 and math.isfinite(self.standstill_gap)):
+            raise EditFollowerError(f"safety filter: standstill_gap must be >= 0, got {self.standstill_gap}")
+
+
+@dataclass(frozen=True)
+class _Ops:
+    """The few elementwise functions the filter needs, for numpy arrays or for plain floats: one formula serves
+    the batched path and the batch-1 path (numpy's per-call cost on a 1-element array would dominate a step)."""
+
+    clip: Any
+    minimum: Any
+    maximum: Any
+    sqrt: Any
+    where: Any
+
+
+_ARRAY_OPS = _Ops(np.clip, np.minimum, np.maximum, np.sqrt, np.where)
+_FLOAT_OPS = _Ops(
+    lambda x, lo, hi: min(max(x, lo), hi), min, max, math.sqrt, lambda condition, a, b: a if condition else b
+)
+
+
+def safe_speed(
+    gap: np.ndarray, v: np.ndarray, v_leader: np.ndarray, dt: float, config: SafetyConfig, ops: _Ops = _ARRAY_OPS
+) -> np.ndarray:
+    """Highest speed [m/s] the follower may reach at the next step, (N,) from (N,) gap [m] and speeds [m/s].
+
+    Worst case: from now on the leader brakes at ``B = leader_max_braking`` to a stop; the follower holds this
+    step's command for one step (reaction time ``dt``), then brakes at ``b = min(max_braking, B)``. Planning
+    with ``b <= B`` puts the smallest gap of the worst case at the next step or at the follower's stop, so two
+    conditions suffice:
+
+    - stop: ``dt (v + v') / 2 + v'^2 / (2 b) + b dt^2 / 8 <= gap - s_min + v_leader^2 / (2 B)``, the follower's
+      distance (this step, then braking; ``b dt^2 / 8`` bounds what the trapezoid adds at the final stop) within
+      the leader's braking distance;
+    - next step: ``gap + dt / 2 (v_leader + max(v_leader - B dt, 0) - v - v') >= s_min``.
+
+    The distances are those of the simulator's trapezoid gap update, so the bound holds for it exactly, and it
+    is recursive: a state that meets it leaves braking at ``b`` as a command that meets it at the next step.
+    A negative result means no speed is safe (the state was already unsafe); 0 means only standing still is.
+    ``ops``: plain floats in, a float out with :data:`_FLOAT_OPS`.
+    """
+    b_lead = config.leader_max_braking
+    b = min(config.max_braking, b_lead)
+    margin = gap - config.standstill_gap
+    reserve = margin + v_leader * v_leader / (2.0 * b_lead) - 0.5 * dt * v - b * dt * dt / 8.0
+    half = 0.5 * b * dt
+    # standing still at the next step is safe if this step's distance alone fits (no final-stop rounding then)
+    still = ops.where(reserve + b * dt * dt / 8.0 >= 0, 0.0, -1.0)
+    stop = ops.where(reserve >= 0, ops.sqrt(half * half + 2.0 * b * ops.maximum(reserve, 0.0)) - half, still)
+    next_step = 2.0 * margin / dt + v_leader + ops.maximum(v_leader - b_lead * dt, 0.0) - v
+    return ops.minimum(stop, next_step)
+
+
+def _filter(
+    command: Any, previous: Any, gap: Any, v: Any, v_leader: Any, dt: float, c: SafetyConfig, ops: _Ops
+) -> tuple[Any, tuple[Any, Any, Any, Any]]:
+    """The filter's arithmetic: (filtered command, hits per constraint in :data:`CONSTRAINTS` order).
+
+    ``previous`` is the last filtered command, or None at the first step (no jerk bound then).
+    """
+    out = ops.clip(command, -c.max_braking, c.max_acceleration)
+    hit_accel = out != command
+    hit_jerk: Any = False
+    if previous is not None and math.isfinite(c.max_jerk):
+        step = c.max_jerk * dt
+        limited = ops.clip(out, previous - step, previous + step)
+        hit_jerk = limited != out
+        out = limited
+    bound = (safe_speed(gap, v, v_leader, dt, c, ops) - v) / dt  # highest safe command
+    # even full braking is not enough (beyond float rounding: a follower braking fully on the bound is fine)
+    infeasible = bound < -c.max_braking - ROUNDING
+    hit_safe = (out > bound) & (bound >= -c.max_braking - ROUNDING)
+    out = ops.maximum(ops.minimum(out, bound), -c.max_braking)
+    return out, (hit_accel, hit_jerk, hit_safe, infeasible)
+
+
+class SafetyFilter:
+    """Acceleration, jerk and safe-speed limits on a batch of commands (see the module docstring).
+
+    Keeps the previous command of each vehicle (for the jerk bound) and counts interventions per vehicle.
+
+    Attributes:
+        counts: constraint (:data:`CONSTRAINTS`) -> (N,) number of steps it changed the command.
+        last_intervened: (N,) bool, whether the last call changed each command.
+    """
+
+    def __init__(self, config: SafetyConfig, dt: float) -> None:
+        self.config = config
+        self.dt = float(dt)
+        self.reset(0)
+
+    def reset(self, n: int) -> None:
+        """Forget the previous commands and zero the counts, for ``n`` vehicles."""
+        self.previous = np.zeros(n)  # (N,) last filtered command [m/s^2]
+        self.started = False  # is there a previous command
+        self.counts = {name: np.zeros(n, dtype=np.int64) for name in CONSTRAINTS}
+        self.last_intervened = np.zeros(n, dtype=bool)
+
+    def reset_counts(self) -> None:
+        """Zero the intervention counts (the jerk state is kept; e.g. after a warm-up)."""
+        for count in self.counts.values():
+            count[:] = 0
+
+    def __call__(self, gap: np.ndarray, v: np.ndarray, v_leader: np.ndarray, command: np.ndarray) -> np.ndarray:
+        """Filtered (N,) command [m/s^2] for (N,) gap [m], speeds [m/s] and model command [m/s^2]."""
+        previous = self.previous if self.started else None
+        out, hits = _filter(command, previous, gap, v, v_leader, self.dt, self.config, _ARRAY_OPS)
+        for name, hit in zip(CONSTRAINTS, hits, strict=True):
+            self.counts[name] += hit
+        self.last_intervened = hits[0] | hits[1] | hits[2] | hits[3]
+        self.previous, self.started = out.copy(), True
+        return out
+
+    def one(self, gap: float, v: float, v_leader: float, command: float) -> float:
+        """:meth:`__call__` for one vehicle with plain floats (the same arithmetic, without numpy's overhead)."""
+        previous = float(self.previous[0]) if self.started else None
+        out, hits = _filter(command, previous, gap, v, v_leader, self.dt, self.config, _FLOAT_OPS)
+        for name, hit in zip(CONSTRAINTS, hits, strict=True):
+            if hit:
+                self.counts[name][0] += 1
+        self.last_intervened[0] = hits[0] or hits[1] or hits[2] or hits[3]
+        self.previous[0], self.started = out, True
+        return out
+
+
+_FLOATS = (float, int, np.float64, np.float32)
+
+
+def _as_vector(name: str, value: Any) -> np.ndarray:
+    """A scalar or (N,) array as a float64 (N,) or () array; refuses other shapes."""
+    array = np.asarray(value, dtype=np.float64)
+    if array.ndim > 1:
+        raise ObservationError(f"{name} must be a scalar or an array of shape (N,), got shape {array.shape}")
+    return array
+
+
+def _check_values(name: str, array: np.ndarray) -> None:
+    """Refuse NaN, infinite or negative values, naming the first offending vehicle."""
+    bad = ~np.isfinite(array) | (array < 0)
+    if bad.any():
+        i = int(np.flatnonzero(bad.reshape(-1))[0])
+        value = float(array.reshape(-1)[i])
+        what = "NaN" if math.isnan(value) else "infinite" if math.isinf(value) else "negative"
+        raise ObservationError(f"{name} of vehicle {i} is {what} ({value}); the follower needs finite values >= 0")
+
+
+class Follower:
+    """An ACC controller: a car-following model, a discourtesy setting and a safety filter, for N vehicles.
+
+    Build it with :meth:`load`. Each :meth:`step` takes the current gap, ego speed and leader speed and returns
+    the command for the next ``dt`` seconds; the model's recurrent state is kept between steps.
+
+    Attributes:
+        model: the model (eval mode). dt: control period [s]. history_steps: H, the encoder history length.
+        refresh_steps: steps between re-begins from the rolling history. filter: the safety filter or None.
+        metric: the psi metric of an ``Edit_`` model (None for a baseline). psi_median: the training median
+            of that metric (the default request; None for a baseline). name: the model's display name.
+    """
+
+    def __init__(
+        self,
+        model: CarFollowingModel,
+        *,
+        dt: float = 1.0 / HZ,
+        history_steps: int = round(HISTORY_S * HZ),
+        refresh_steps: int = round(HORIZON_S * HZ),
+        safety: SafetyConfig | None = SafetyConfig(),
+    ) -> None:
+        if not (dt > 0 and math.isfinite(dt)):
+            raise EditFollowerError(f"follower: dt must be a positive number of seconds, got {dt}")
+        if history_steps < 1 or refresh_steps < 1:
+            raise EditFollowerError("follower: history_steps and refresh_steps must be at least 1")
+        self.model = model.eval()
+        self.dt = float(dt)
+        self.history_steps = int(history_steps)
+        self.refresh_steps = int(min(refresh_steps, _position_budget(model, history_steps)))
+        self.filter = None if safety is None else SafetyFilter(safety, dt)
+        self.name = model.config.display_name
+        self.conditioned = bool(model.config.conditioned)
+        self.metric = model.config.metric if self.conditioned else None
+        self.psi_median = float(model.normalization.psi_median[self.metric]) if self.metric else None
+        self._psi = np.asarray(self.psi_median if self.conditioned else np.nan, dtype=np.float64)
+        self._factor = np.asarray(1.0 if self.conditioned else np.nan, dtype=np.float64)
+        self._given_history: np.ndarray | None = None
+        self.reset()
+
+    @classmethod
+    def load(
+        cls,
+        checkpoint: str | Path | Checkpoint,
+        *,
+        safety: SafetyConfig | None = SafetyConfig(),
+        refresh_s: float | None = None,
+    ) -> Follower:
+        """A follower from a checkpoint file (or a loaded :class:`~editfollower.checkpoint.Checkpoint`).
+
+        Args:
+            checkpoint: path of a ``.pt`` checkpoint, or a loaded one.
+            safety: the safety filter's numbers; None switches the filter off (the command is then only bounded
+                by the physics' +-ACCEL_LIMIT).
+            refresh_s: re-begin the model from its rolling history every ``refresh_s`` seconds; default the
+                training horizon (``horizon_s``); ``math.inf`` never (the transformer is still re-begun before
+                its position table ends).
+        """
+        ck = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+        train = ck.train_config or {}
+        hz = float(train.get("hz", HZ))
+        history = max(1, round(float(train.get("history_s", HISTORY_S)) * hz))
+        if refresh_s is None:
+            refresh_s = float(train.get("horizon_s", HORIZON_S))
+        if not refresh_s > 0:
+            raise EditFollowerError(f"follower: refresh_s must be positive, got {refresh_s}")
+        refresh = 10**9 if math.isinf(refresh_s) else max(1, round(refresh_s * hz))
+        return cls(ck.model, dt=1.0 / hz, history_steps=history, refresh_steps=refresh, safety=safety)
+
+    # -- the knob ---------------------------------------------------------------------------------------------
+
+    @property
+    def psi(self) -> np.ndarray:
+        """Requested discourtesy, raw units: () or (N,) array (NaN for a baseline)."""
+        return self._psi.copy()
+
+    @property
+    def psi_factor(self) -> np.ndarray:
+        """The request as a multiple of the training median: () or (N,) array (NaN for a baseline)."""
+        return self._factor.copy()
+
+    def set_discourtesy(self, psi: Any = None, *, factor: Any = None) -> None:
+        """Ask for discourtesy ``psi`` (raw units of the model's metric), or ``factor`` times the training median.
+
+        Either may be a scalar (every vehicle) or an (N,) array (one per vehicle). Takes effect at the next
+        :meth:`step`, which re-begins the model from its rolling history (psi conditions the encoder too).
+
+        Raises:
+            EditFollowerError: the model is a baseline (it has no knob), both or neither argument given, or a
+            value that is not finite (and positive, for log-scaled psi).
+        """
+        if not self.conditioned:
+            raise EditFollowerError(
+                f"{self.name} is a baseline model without a discourtesy knob; use an Edit_ checkpoint"
+            )
+        if (psi is None) == (factor is None):
+            raise EditFollowerError("set_discourtesy takes either psi or factor, not both and not neither")
+        if factor is not None:
+            factor_array = _as_vector("factor", factor)
+            if not (np.isfinite(factor_array).all() and (factor_array > 0).all()):
+                raise EditFollowerError(f"discourtesy factor must be finite and positive, got {factor}")
+            psi_array = factor_array * self.psi_median
+        else:
+            psi_array = _as_vector("psi", psi)
+            factor_array = psi_array / self.psi_median if self.psi_median else np.full_like(psi_array, np.nan)
+        positive = self.model.config.psi_scale == "log"
+        if not np.isfinite(psi_array).all() or (positive and not (psi_array > 0).all()):
+            raise EditFollowerError(
+                f"requested {self.metric} psi must be finite{' and positive' if positive else ''}, got {psi_array}"
+            )
+        if self._n is not None and psi_array.ndim == 1 and len(psi_array) != self._n:
+            raise EditFollowerError(f"psi for {len(psi_array)} vehicles, but the follower drives {self._n}")
+        self._psi, self._factor = psi_array, factor_array
+        self._psi_changed = True
+
+    # -- state ------------------------------------------------------------------------------------------------
+
+    def reset(self, history: Any = None) -> None:
+        """Forget the recurrent state, the rolling history, the filter's state and its counts.
+
+        Args:
+            history: None to begin at the first :meth:`step` from a steady history (H copies of its
+                observation); or a recorded history, (H', 4) for one vehicle or (N, H', 4), raw
+                ``[gap, v_leader, v_follower, dv]`` in Feature order, oldest first, its last row the state the
+                first :meth:`step` observes. H' != H is padded at the front (first row repeated) or cut to H.
+        """
+        self._state: Any = None
+        self._n: int | None = None
+        self._steps = 0  # steps since the last begin
+        self._psi_changed = False
+        self._given_history = None
+        if history is not None:
+            array = np.asarray(history, dtype=np.float64)
+            if array.ndim == 2:
+                array = array[None]
+            if array.ndim != 3 or array.shape[2] != N_STATE_FEATURES or array.shape[1] < 1:
+                raise ObservationError(f"history must be (H, 4) or (N, H, 4), got shape {np.shape(history)}")
+            for name, column in (
+                ("gap", Feature.GAP),
+                ("v_leader", Feature.V_LEADER),
+                ("v_follower", Feature.V_FOLLOWER),
+            ):
+                _check_values(f"history {name}", array[:, :, column])
+            if not np.isfinite(array[:, :, Feature.DV]).all():
+                raise ObservationError("history dv contains NaN or infinite values")
+            h = self.history_steps
+            if array.shape[1] < h:
+                array = np.concatenate([np.repeat(array[:, :1], h - array.shape[1], axis=1), array], axis=1)
+            self._given_history = array[:, -h:]
+            self._allocate(len(array))
+        if self.filter is not None and self._n is None:
+            self.filter.reset(0)
+
+    def _allocate(self, n: int) -> None:
+        """Buffers for n vehicles: the observation and the rolling history, as torch tensors sharing numpy memory
+        (writing a few numbers through numpy is much cheaper than through torch indexing)."""
+        psi_n = self._psi.shape[0] if self._psi.ndim == 1 else None
+        if psi_n is not None and psi_n != n:
+            raise ObservationError(f"{n} vehicles observed, but psi was set for {psi_n}")
+        self._n = n
+        self._obs_np = np.zeros((n, N_STATE_FEATURES), dtype=np.float32)
+        self._obs = torch.from_numpy(self._obs_np)
+        self._hist_np = np.zeros((n, self.history_steps, N_STATE_FEATURES), dtype=np.float32)
+        self._hist = torch.from_numpy(self._hist_np)
+        self._ring = 0  # next slot of the rolling history (its oldest row)
+        self._psi_t: torch.Tensor | None = None
+        if self.filter is not None:
+            self.filter.reset(n)
+
+    @property
+    def n_vehicles(self) -> int | None:
+        """N, once known (after the first step or a recorded history; None before)."""
+        return self._n
+
+    @property
+    def interventions(self) -> dict[str, np.ndarray]:
+        """Safety-filter interventions since the last reset: constraint -> (N,) counts of steps (empty if off)."""
+        if self.filter is None:
+            return {}
+        return {name: count.copy() for name, count in self.filter.counts.items()}
+
+    @property
+    def last_intervened(self) -> np.ndarray:
+        """(N,) bool: did the filter change the last command (all False when it is off)."""
+        if self.filter is None:
+            return np.zeros(self._n or 0, dtype=bool)
+        return self.filter.last_intervened.copy()
+
+    # -- control ----------------------------------------------------------------------------------------------
+
+    def step(self, gap: Any, v_ego: Any, v_lead: Any) -> Any:
+        """The acceleration command [m/s^2] for the next ``dt`` seconds.
+
+        Args:
+            gap: bumper-to-bumper gap to the leader [m], scalar or (N,). v_ego, v_lead: speeds [m/s].
+
+        Returns:
+            A float if every argument is a scalar (and N is 1), else an (N,) float64 array: the filtered command
+            (the model's command bounded by +-ACCEL_LIMIT when the filter is off).
+
+        Raises:
+            ObservationError: NaN, infinite or negative values, or shapes that do not fit N.
+        """
+        if type(gap) in _FLOATS and type(v_ego) in _FLOATS and type(v_lead) in _FLOATS and self._n in (None, 1):
+            return self._step_one(float(gap), float(v_ego), float(v_lead))
+        gap_a, ego_a, lead_a = _as_vector("gap", gap), _as_vector("v_ego", v_ego), _as_vector("v_lead", v_lead)
+        try:
+            gap_a, ego_a, lead_a = np.broadcast_arrays(gap_a, ego_a, lead_a)
+        except ValueError:
+            raise ObservationError(
+                f"gap, v_ego and v_lead shapes {gap_a.shape}, {ego_a.shape}, {lead_a.shape} do not broadcast"
+            ) from None
+        _check_values("gap", gap_a)
+        _check_values("v_ego", ego_a)
+        _check_values("v_lead", lead_a)
+        given = gap_a.shape[0] if gap_a.ndim else None
+        if self._n is None:
+            self._allocate(given or (len(self._psi) if self._psi.ndim == 1 else 1))
+        elif given is not None and given != self._n:
+            raise ObservationError(f"observations for {given} vehicles, but the follower drives {self._n}")
+        shape = (self._n,)
+        gap_a, ego_a, lead_a = (np.broadcast_to(x, shape) for x in (gap_a, ego_a, lead_a))
+        obs = self._obs_np
+        obs[:, Feature.GAP] = gap_a
+        obs[:, Feature.V_LEADER] = lead_a
+        obs[:, Feature.V_FOLLOWER] = ego_a
+        obs[:, Feature.DV] = lead_a - ego_a
+        out = self._command().numpy().astype(np.float64)
+        if self.filter is not None:
+            out = self.filter(gap_a, ego_a, lead_a, out)
+        else:
+            out = np.clip(out, -ACCEL_LIMIT, ACCEL_LIMIT)
+        return out if given is not None or self._n > 1 else float(out[0])
+
+    def _step_one(self, gap: float, v_ego: float, v_lead: float) -> float:
+        """:meth:`step` for one vehicle given plain floats: the same numbers with less per-call overhead."""
+        for name, value in (("gap", gap), ("v_ego", v_ego), ("v_lead", v_lead)):
+            if not (value >= 0 and math.isfinite(value)):
+                _check_values(name, np.asarray([value]))
+        if self._n is None:
+            self._allocate(len(self._psi) if self._psi.ndim == 1 else 1)
+        obs = self._obs_np[0]
+        obs[Feature.GAP] = gap
+        obs[Feature.V_LEADER] = v_lead
+        obs[Feature.V_FOLLOWER] = v_ego
+        # float32 of the float64 difference, as the batched path computes it
+        obs[Feature.DV] = v_lead - v_ego
+        raw = self._command().item()
+        if self.filter is None:
+            return min(max(raw, -ACCEL_LIMIT), ACCEL_LIMIT)
+        return self.filter.one(gap, v_ego, v_lead, raw)
+
+    def _command(self) -> torch.Tensor:
+        """The model's (N,) command for the observation in ``self._obs``, (re-)beginning the model when due."""
+        with torch.inference_mode():
+            self._record(self._obs_np)
+            if self._state is None or self._steps >= self.refresh_steps or self._psi_changed:
+                self._begin()
+            command, self._state = self.model.step(self._state, self._obs)
+        self._steps += 1
+        return command
+
+    def _record(self, obs: np.ndarray) -> None:
+        """Append the observation to the rolling history; at the very start, fill it (steady or recorded)."""
+        if self._state is None and self._given_history is not None:
+            self._hist_np[:] = self._given_history  # its last row is this observation's state
+            self._given_history = None
+            self._ring = 0
+        elif self._state is None:
+            self._hist_np[:] = obs[:, None, :]  # steady history: H copies of the first observation
+            self._ring = 0
+        else:
+            self._hist_np[:, self._ring] = obs
+            self._ring = (self._ring + 1) % self.history_steps
+
+    def _begin(self) -> None:
+        """(Re-)begin the model from the rolling history, oldest row first, with the current psi."""
+        r = self._ring
+        history = torch.cat([self._hist[:, r:], self._hist[:, :r]], dim=1) if r else self._hist.clone()
+        if self.conditioned:
+            self._psi_t = torch.from_numpy(np.broadcast_to(self._psi, (self._n,)).astype(np.float32))
+        self._state = self.model.begin(history, self._psi_t)
+        self._steps = 0
+        self._psi_changed = False
+
+
+def _position_budget(model: CarFollowingModel, history_steps: int) -> int:
+    """Most steps the model may decode after one begin: the transformer's positional table limits it."""
+    if model.config.name == "transformer":
+        from editfollower.models.transformer import MAX_POSITIONS
+
+        if history_steps >= MAX_POSITIONS:
+            raise EditFollowerError(f"transformer: a history of {history_steps} steps fills its {MAX_POSITIONS}")
+        return MAX_POSITIONS - history_steps
+    return 10**9

@@ -1,0 +1,352 @@
+"""The ACC controller: its API (scalars or batches, reset, the knob), its invalid-input errors, and the safety
+filter's guarantees (bounded, finite commands; no collision behind a leader braking within the stated limit)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from editfollower.checkpoint import checkpoint_payload, save_checkpoint
+from editfollower.errors import EditFollowerError
+from editfollower.follower import (
+    CONSTRAINTS,
+    Follower,
+    ObservationError,
+    SafetyConfig,
+    SafetyFilter,
+    safe_speed,
+)
+from editfollower.models import ModelConfig, build_model
+from editfollower.models.transformer import MAX_POSITIONS
+from editfollower.physics import ACCEL_LIMIT, _advance, spacing_update
+from editfollower.synthetic import idm_population
+from editfollower.windows import Normalization, make_windows
+
+TRAIN = {"hz": 10.0, "history_s": 4.0, "horizon_s": 11.0}
+EDIT_LSTM_IDM = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8)
+CONFIGS = [
+    EDIT_LSTM_IDM,
+    ModelConfig("lstm", conditioned=True, metric="speed", hidden=8),
+    ModelConfig("transformer", conditioned=True, metric="headway", hidden=8, heads=2),
+    ModelConfig("lstm", hidden=8),
+    ModelConfig("idm"),
+]
+
+
+@pytest.fixture(scope="module")
+def normalization() -> Normalization:
+    events, _ = idm_population(8, duration_s=16.0, seed=3)
+    return Normalization.fit(make_windows(events))
+
+
+def make_model(config: ModelConfig, normalization: Normalization, seed: int = 0):
+    torch.manual_seed(seed)
+    return build_model(config, normalization).eval()
+
+
+@pytest.fixture(scope="module")
+def checkpoints(normalization, tmp_path_factory) -> dict[str, object]:
+    """Untrained checkpoints (random weights; an untrained lstm_idm is a typical IDM)."""
+    out = tmp_path_factory.mktemp("followers")
+    paths = {}
+    for config in CONFIGS:
+        payload = checkpoint_payload(make_model(config, normalization), TRAIN, "test")
+        paths[config.display_name] = save_checkpoint(out / f"{config.display_name}.pt", payload)
+    return paths
+
+
+def scripted(n: int, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, n) gaps [m], ego and leader speeds [m/s] of plausible, varied following states."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(steps)[:, None] * 0.1
+    v_lead = 18 + 4 * np.sin(0.4 * t + rng.uniform(0, 6, n))
+    v_ego = v_lead - 1.5 * np.cos(0.3 * t + rng.uniform(0, 6, n))
+    gap = 25 + 8 * np.sin(0.2 * t + rng.uniform(0, 6, n))
+    return gap, v_ego, v_lead
+
+
+def test_load_reads_rate_history_and_horizon_from_the_checkpoint(checkpoints, normalization, tmp_path):
+    follower = Follower.load(checkpoints["Edit_LSTM_IDM"])
+    assert (follower.dt, follower.history_steps, follower.refresh_steps) == (0.1, 40, 110)
+    assert follower.psi == pytest.approx(normalization.psi_median["headway"])
+    assert follower.psi_factor == 1.0
+    payload = checkpoint_payload(make_model(EDIT_LSTM_IDM, normalization), {"hz": 25.0, "history_s": 2.0}, "x")
+    fast = Follower.load(save_checkpoint(tmp_path / "fast.pt", payload), refresh_s=4.0)
+    assert (fast.dt, fast.history_steps, fast.refresh_steps) == (0.04, 50, 100)
+
+
+def test_scalars_give_a_float_and_arrays_give_an_array(checkpoints):
+    follower = Follower.load(checkpoints["Edit_LSTM_IDM"])
+    command = follower.step(30.0, 20.0, 20.0)
+    assert isinstance(command, float) and math.isfinite(command)
+    batch = Follower.load(checkpoints["Edit_LSTM_IDM"])
+    commands = batch.step(np.array([30.0, 10.0, 60.0]), 20.0, np.array([20.0, 15.0, 25.0]))
+    assert commands.shape == (3,) and commands.dtype == np.float64
+    assert batch.n_vehicles == 3
+    assert commands[0] == pytest.approx(command, abs=1e-6)  # the same state gives the same command
+
+
+@pytest.mark.parametrize("name", [c.display_name for c in CONFIGS])
+def test_a_batch_gives_the_numbers_of_a_loop_of_single_followers(checkpoints, name):
+    factors = np.array([0.6, 1.0, 1.4])
+    conditioned = name.startswith("Edit_")
+    gap, v_ego, v_lead = scripted(3, 40, seed=1)
+    # re-begin every 1.5 s so that the rolling history is exercised too
+    batch = Follower.load(checkpoints[name], refresh_s=1.5)
+    if conditioned:
+        batch.set_discourtesy(factor=factors)
+    batched = np.stack([batch.step(gap[k], v_ego[k], v_lead[k]) for k in range(len(gap))])
+    for i in range(3):
+        single = Follower.load(checkpoints[name], refresh_s=1.5)
+        if conditioned:
+            single.set_discourtesy(factor=float(factors[i]))
+        alone = [single.step(float(gap[k, i]), float(v_ego[k, i]), float(v_lead[k, i])) for k in range(len(gap))]
+        # float32 matrix products of 3 rows and of 1 row round differently (measured: up to 2.4e-6 m/s^2)
+        np.testing.assert_allclose(batched[:, i], alone, rtol=0, atol=1e-5)
+        for constraint in CONSTRAINTS:
+            assert single.interventions[constraint][0] == batch.interventions[constraint][i]
+
+
+def test_reset_restores_the_start(checkpoints):
+    follower = Follower.load(checkpoints["Edit_Transformer"], refresh_s=2.0)
+    follower.set_discourtesy(factor=np.array([0.7, 1.3]))
+    gap, v_ego, v_lead = scripted(2, 45, seed=2)
+
+    def run() -> np.ndarray:
+        return np.stack([follower.step(gap[k], v_ego[k], v_lead[k]) for k in range(len(gap))])
+
+    first = run()
+    counts = follower.interventions
+    follower.reset()
+    assert np.array_equal(run(), first)
+    assert all(np.array_equal(follower.interventions[k], counts[k]) for k in CONSTRAINTS)
+    assert np.array_equal(follower.psi_factor, [0.7, 1.3])  # the request survives a reset
+
+
+def test_set_discourtesy_changes_what_an_edit_model_does(checkpoints):
+    gap, v_ego, v_lead = scripted(1, 30, seed=4)
+    outputs = {}
+    for factor in (0.5, 1.5):
+        follower = Follower.load(checkpoints["Edit_LSTM_IDM"], safety=None)
+        follower.set_discourtesy(factor=factor)
+        outputs[factor] = np.array([follower.step(gap[k, 0], v_ego[k, 0], v_lead[k, 0]) for k in range(30)])
+    assert np.abs(outputs[0.5] - outputs[1.5]).max() > 1e-3
+    # a change in the middle of a run takes effect at the next step (the model is re-begun with the new psi)
+    follower = Follower.load(checkpoints["Edit_LSTM_IDM"], safety=None)
+    follower.set_discourtesy(factor=0.5)
+    mixed = [follower.step(gap[k, 0], v_ego[k, 0], v_lead[k, 0]) for k in range(10)]
+    follower.set_discourtesy(psi=1.5 * follower.psi_median)
+    mixed.append(follower.step(gap[10, 0], v_ego[10, 0], v_lead[10, 0]))
+    np.testing.assert_allclose(mixed[:10], outputs[0.5][:10], rtol=0, atol=0)
+    assert mixed[10] != pytest.approx(outputs[0.5][10], abs=1e-4)
+    assert follower.psi_factor == pytest.approx(1.5)
+
+
+def test_a_baseline_refuses_the_knob_and_bad_requests_are_refused(checkpoints):
+    baseline = Follower.load(checkpoints["LSTM"])
+    assert baseline.psi_median is None and math.isnan(baseline.psi)
+    with pytest.raises(EditFollowerError, match="baseline model without a discourtesy knob"):
+        baseline.set_discourtesy(factor=1.2)
+    edit = Follower.load(checkpoints["Edit_LSTM_IDM"])
+    for kwargs in ({}, {"psi": 0.5, "factor": 1.0}, {"factor": -1.0}, {"factor": math.nan}, {"psi": 0.0}):
+        with pytest.raises(EditFollowerError):
+            edit.set_discourtesy(**kwargs)
+    edit.step(np.ones(3) * 20, 10.0, 10.0)
+    with pytest.raises(EditFollowerError, match="psi for 2 vehicles, but the follower drives 3"):
+        edit.set_discourtesy(factor=[1.0, 1.2])
+
+
+@pytest.mark.parametrize(
+    ("gap", "v_ego", "v_lead", "message"),
+    [
+        (math.nan, 20.0, 20.0, "gap of vehicle 0 is NaN"),
+        (-0.5, 20.0, 20.0, "gap of vehicle 0 is negative"),
+        (np.array([10.0, -1.0]), 20.0, 20.0, "gap of vehicle 1 is negative"),
+        (30.0, math.inf, 20.0, "v_ego of vehicle 0 is infinite"),
+        (30.0, 20.0, -3.0, "v_lead of vehicle 0 is negative"),
+        (np.ones((2, 2)), 20.0, 20.0, "shape"),
+        (np.ones(2), np.ones(3), 20.0, "do not broadcast"),
+    ],
+)
+def test_invalid_observations_raise_a_clear_error(checkpoints, gap, v_ego, v_lead, message):
+    follower = Follower.load(checkpoints["Edit_LSTM_IDM"])
+    with pytest.raises(ObservationError, match=message) as raised:
+        follower.step(gap, v_ego, v_lead)
+    assert isinstance(raised.value, ValueError) and isinstance(raised.value, EditFollowerError)
+
+
+def test_a_fixed_batch_refuses_another_size(checkpoints):
+    follower = Follower.load(checkpoints["IDM"])
+    follower.step(np.full(4, 30.0), 20.0, 20.0)
+    with pytest.raises(ObservationError, match="observations for 2 vehicles, but the follower drives 4"):
+        follower.step(np.full(2, 30.0), 20.0, 20.0)
+    assert follower.step(30.0, 20.0, 20.0).shape == (4,)  # scalars broadcast to the batch
+    follower.reset()
+    assert isinstance(follower.step(30.0, 20.0, 20.0), float)  # a reset forgets the batch size
+
+
+@pytest.fixture(scope="module")
+def models(normalization) -> dict[str, object]:
+    return {config.display_name: make_model(config, normalization) for config in CONFIGS}
+
+
+@pytest.fixture(scope="module")
+def lstm_idm(models):
+    return models["Edit_LSTM_IDM"]
+
+
+finite_gap = st.floats(0.0, 1e4, allow_nan=False)
+finite_speed = st.floats(0.0, 1e3, allow_nan=False)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    states=st.lists(st.tuples(finite_gap, finite_speed, finite_speed), min_size=1, max_size=6),
+    factor=st.floats(0.2, 5.0),
+)
+@pytest.mark.parametrize("name", [c.display_name for c in CONFIGS])
+def test_any_finite_state_gives_a_finite_command_inside_the_limits(models, name, states, factor):
+    config = SafetyConfig()
+    follower = Follower(models[name], safety=config)
+    if follower.conditioned:
+        follower.set_discourtesy(factor=factor)
+    previous = None
+    for gap, v_ego, v_lead in states:
+        before = {k: int(v.sum()) for k, v in follower.interventions.items()}  # no vehicles before the first step
+        command = follower.step(gap, v_ego, v_lead)
+        assert math.isfinite(command)
+        assert -config.max_braking <= command <= config.max_acceleration
+        safety_braked = any(follower.interventions[k][0] > before[k] for k in ("safe_speed", "infeasible"))
+        if previous is not None and not safety_braked:  # only the safe speed may brake beyond the jerk bound
+            assert abs(command - previous) <= config.max_jerk * follower.dt + 1e-9
+        previous = command
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    gap=st.one_of(st.just(math.nan), st.floats(max_value=-1e-9, allow_nan=False, allow_infinity=False)),
+    v=finite_speed,
+)
+def test_nan_or_negative_gaps_raise(lstm_idm, gap, v):
+    follower = Follower(lstm_idm)
+    with pytest.raises(ObservationError, match="gap of vehicle 0"):
+        follower.step(gap, v, v)
+    with pytest.raises(ObservationError, match="gap of vehicle 1"):
+        follower.step(np.array([10.0, gap]), v, v)
+
+
+def test_without_the_filter_the_command_is_only_bounded_by_the_vehicle(checkpoints):
+    follower = Follower.load(checkpoints["Edit_LSTM"], safety=None)
+    commands = [follower.step(2.0, 30.0, 0.0) for _ in range(5)]  # a wall 2 m ahead at 30 m/s
+    assert all(-ACCEL_LIMIT <= c <= ACCEL_LIMIT for c in commands)
+    assert follower.interventions == {}
+    guarded = Follower.load(checkpoints["Edit_LSTM"])
+    assert guarded.step(2.0, 30.0, 0.0) == -SafetyConfig().max_braking
+    assert guarded.interventions["infeasible"][0] == 1 and guarded.last_intervened[0]
+
+
+def test_a_recorded_history_starts_the_model_from_real_context(checkpoints):
+    gap, v_ego, v_lead = scripted(1, 41, seed=5)
+    history = np.stack([gap[:40, 0], v_lead[:40, 0], v_ego[:40, 0], v_lead[:40, 0] - v_ego[:40, 0]], axis=-1)
+    steady = Follower.load(checkpoints["Edit_LSTM"], safety=None)
+    recorded = Follower.load(checkpoints["Edit_LSTM"], safety=None)
+    recorded.reset(history=history)
+    assert recorded.n_vehicles == 1
+    a = steady.step(gap[39, 0], v_ego[39, 0], v_lead[39, 0])
+    b = recorded.step(gap[39, 0], v_ego[39, 0], v_lead[39, 0])
+    assert a != pytest.approx(b, abs=1e-6)
+    short = Follower.load(checkpoints["Edit_LSTM"], safety=None)
+    short.reset(history=history[-1:])  # one row, padded: the steady history of that state
+    assert short.step(gap[39, 0], v_ego[39, 0], v_lead[39, 0]) == pytest.approx(a, abs=1e-6)
+    with pytest.raises(ObservationError, match="history must be"):
+        recorded.reset(history=np.ones((40, 3)))
+    with pytest.raises(ObservationError, match="history gap of vehicle 0 is negative"):
+        recorded.reset(history=-np.ones((40, 4)))
+
+
+def test_the_transformer_runs_past_its_position_table(checkpoints):
+    follower = Follower.load(checkpoints["Edit_Transformer"], refresh_s=math.inf)
+    assert follower.refresh_steps == MAX_POSITIONS - follower.history_steps
+    gap, v_ego, v_lead = scripted(2, MAX_POSITIONS + 100, seed=6)
+    commands = np.stack([follower.step(gap[k], v_ego[k], v_lead[k]) for k in range(len(gap))])
+    assert np.isfinite(commands).all()
+
+
+# -- the filter on its own: the guarantee behind "zero collisions" ----------------------------------------------
+
+
+def worst_case_stop(gap: float, v: float, v_leader: float, v_next: float, config: SafetyConfig, dt: float) -> float:
+    """Smallest gap [m] when the follower reaches ``v_next`` at the next step and then brakes at
+    min(max_braking, leader_max_braking) while the leader brakes at leader_max_braking from now on (the
+    project's trapezoid gap update)."""
+    b = min(config.max_braking, config.leader_max_braking)
+    g, ego, lead = (torch.tensor([x], dtype=torch.float64) for x in (gap, v, v_leader))
+    ego_next = torch.tensor([v_next], dtype=torch.float64)
+    smallest = gap
+    for _ in range(10_000):
+        lead_next = (lead - config.leader_max_braking * dt).clamp_min(0.0)
+        g = spacing_update(g, lead - ego, lead_next - ego_next, dt)
+        smallest = min(smallest, float(g))
+        if float(ego_next) == 0.0 and float(lead_next) == 0.0:
+            break
+        ego, lead, ego_next = ego_next, lead_next, (ego_next - b * dt).clamp_min(0.0)
+    return smallest
+
+
+@pytest.mark.parametrize(
+    ("gap", "v", "v_leader"), [(50.0, 20.0, 0.0), (30.0, 30.0, 30.0), (12.0, 25.0, 22.0), (5.0, 3.0, 6.0)]
+)
+@pytest.mark.parametrize("braking", [8.0, 6.0])
+def test_the_safe_speed_is_exactly_the_fastest_safe_speed(gap, v, v_leader, braking):
+    config = SafetyConfig(max_braking=braking)
+    dt = 0.1
+    bound = float(safe_speed(np.array([gap]), np.array([v]), np.array([v_leader]), dt, config)[0])
+    assert bound > 0
+    assert worst_case_stop(gap, v, v_leader, bound, config, dt) >= config.standstill_gap - 1e-9
+    # a little faster and the worst case ends inside the reserve: the bound is tight
+    assert worst_case_stop(gap, v, v_leader, bound + 0.05, config, dt) < config.standstill_gap
+    # the same formula on plain floats (the batch-1 path)
+    from editfollower.follower import _FLOAT_OPS
+
+    assert safe_speed(gap, v, v_leader, dt, config, _FLOAT_OPS) == bound
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    v=st.floats(0.0, 40.0),
+    v_leader=st.floats(0.0, 40.0),
+    extra=st.floats(0.0, 30.0),
+    braking=st.sampled_from([8.0, 6.0]),
+    leader_braking=st.sampled_from([8.0, 5.0]),
+    seed=st.integers(0, 2**31),
+)
+def test_the_filter_never_lets_an_aggressive_controller_collide(v, v_leader, extra, braking, leader_braking, seed):
+    """Whatever the controller asks for (here: random, mostly full throttle) and however the leader moves within
+    its stated braking limit, a follower that starts in a safe state keeps at least the standstill gap."""
+    config = SafetyConfig(max_braking=braking, leader_max_braking=leader_braking)
+    dt = 0.1
+    rng = np.random.default_rng(seed)
+    # the smallest safe gap for this state (full braking just meets the bound), plus extra
+    lo, hi = 0.0, 1e4
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        ok = safe_speed(np.array([mid]), np.array([v]), np.array([v_leader]), dt, config)[0] >= max(v - braking * dt, 0)
+        lo, hi = (lo, mid) if ok else (mid, hi)
+    gap = torch.tensor([hi + extra], dtype=torch.float64)
+    ego, lead = torch.tensor([v], dtype=torch.float64), torch.tensor([v_leader], dtype=torch.float64)
+    safety = SafetyFilter(config, dt)
+    safety.reset(1)
+    for _ in range(300):
+        wish = np.array([config.max_acceleration if rng.random() < 0.7 else rng.uniform(-8, 3)])
+        command = safety(gap.numpy(), ego.numpy(), lead.numpy(), wish)
+        lead_next = (lead + dt * rng.choice([-leader_braking, -leader_braking, 0.0, 1.0])).clamp(0.0, 40.0)
+        _, ego_next, _ = _advance(gap, lead, ego, lead_next, torch.from_numpy(command), dt)
+        gap = spacing_update(gap, lead - ego, lead_next - ego_next, dt)
+        ego, lead = ego_next, lead_next
+        assert float(gap) >= config.standstill_gap - 1e-6
+    assert safety.counts["infeasible"][0] == 0
