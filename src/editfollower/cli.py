@@ -230,6 +230,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    """The one-step policy of a checkpoint, with its state as inputs and outputs, as ONNX ([export] extra)."""
+    from editfollower.export import export_checkpoint
+
+    result = export_checkpoint(args.checkpoint, args.output, max_steps=args.max_steps)
+    print(f"step graph:  {result.step_path}\nbegin graph: {result.begin_path}")
+    print(f"state: {', '.join(result.state)}")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     """One self-contained HTML report (and Markdown) of a run directory."""
     from editfollower.experiments.report import build_report
@@ -496,6 +506,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-safety", action="store_true", help="switch the safety filter off (for studies only)")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("export", help="the one-step policy as ONNX, state in and out ([export] extra)")
+    p.add_argument("checkpoint", help="a trained checkpoint (model.pt)")
+    p.add_argument("-o", "--output", required=True, help="step graph file (.onnx); the begin graph goes beside it")
+    p.add_argument("--max-steps", type=int, help="transformer only: KV-cache length in steps (the horizon)")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("report", help="one self-contained HTML report (and Markdown) of a run directory")
     p.add_argument("run_dir", help="a pipeline run directory (e.g. runs/fhwa)")
