@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Set up .venv with the test extras, then lint, check formatting and run the tests. `.ci/run` runs exactly this.
+# Set up .venv with the test extras and SUMO (for the SUMO-in-the-loop test), then lint, check formatting and
+# run the tests. `.ci/run` runs exactly this.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh test
+bash scripts/setup.sh test,sumo
 # the report's browser test drives Debian's Chromium; install it where it is missing and we may
 if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then

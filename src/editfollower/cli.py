@@ -230,6 +230,27 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sumo(args: argparse.Namespace) -> int:
+    """The checkpoint's Follower drives vehicles in SUMO; compared with SUMO's IDM and ACC on the same scenario."""
+    from editfollower.sim.sumo import format_summary, run_sumo
+
+    factors = _factors(args.psi) if args.psi else None
+    result = run_sumo(
+        args.checkpoint,
+        args.scenario,
+        psi_factors=factors,
+        out=args.out,
+        duration_s=args.duration,
+        n_vehicles=args.vehicles,
+        penetration=args.penetration,
+        seed=args.seed,
+        safety=not args.no_safety,
+    )
+    print(format_summary(result.summary))
+    print(f"\nfloating-car data and summary: {args.out}")
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     """The one-step policy of a checkpoint, with its state as inputs and outputs, as ONNX ([export] extra)."""
     from editfollower.export import export_checkpoint
@@ -506,6 +527,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-safety", action="store_true", help="switch the safety filter off (for studies only)")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("sumo", help="SUMO in the loop: Follower-driven vehicles vs SUMO's IDM and ACC ([sumo] extra)")
+    p.add_argument("checkpoint", help="a trained checkpoint (model.pt)")
+    p.add_argument("--scenario", default="highway", help="highway (platoon behind a braking leader) or ring (highway)")
+    p.add_argument("--psi", help="psi factors of the training median (Edit_ models; default 0.5,1,1.5)")
+    p.add_argument("--duration", type=float, help="simulated time [s] (scenario default)")
+    p.add_argument("--vehicles", type=int, help="vehicles (scenario default)")
+    p.add_argument("--penetration", type=float, help="share of Follower-driven vehicles, 0-1 (1)")
+    p.add_argument("--seed", type=int, default=0, help="SUMO seed (0)")
+    p.add_argument("--no-safety", action="store_true", help="switch the Follower's safety filter off")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=cmd_sumo)
 
     p = sub.add_parser("export", help="the one-step policy as ONNX, state in and out ([export] extra)")
     p.add_argument("checkpoint", help="a trained checkpoint (model.pt)")
