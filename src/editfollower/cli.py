@@ -251,6 +251,14 @@ def cmd_sumo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    """The interactive ACC tuning page on this machine ([web] extra)."""
+    from editfollower.web import serve
+
+    serve(args.checkpoint, port=args.port, host=args.host, events_store=args.events, read_events=_read_store)
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     """The one-step policy of a checkpoint, with its state as inputs and outputs, as ONNX ([export] extra)."""
     from editfollower.export import export_checkpoint
@@ -539,6 +547,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-safety", action="store_true", help="switch the Follower's safety filter off")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_sumo)
+
+    p = sub.add_parser("serve", help="the interactive ACC tuning page, local only ([web] extra)")
+    p.add_argument("checkpoint", nargs="?", help="a checkpoint or a directory of them (the main command's runs/fhwa)")
+    p.add_argument("--port", type=int, default=8050, help="port (8050)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1: this machine only)")
+    p.add_argument("--events", help="an event store (.parquet) or 'bundled': its events become scenarios")
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("export", help="the one-step policy as ONNX, state in and out ([export] extra)")
     p.add_argument("checkpoint", help="a trained checkpoint (model.pt)")

@@ -1,0 +1,453 @@
+"""The simulation side of the tuning page, free of any web framework: checkpoints, scenarios, cached runs, figures.
+
+What the page shows for one (model, scenario) is one follower behind the scenario's lead vehicle, at the requested
+discourtesy and at the two references, 0.5x and 1.5x the training median psi. To make the slider answer at once,
+the first request for a (model, scenario) simulates every slider position (:data:`SLIDER_FACTORS`, 60 factors) in
+one batched :func:`~editfollower.sim.simulate.simulate` call (a batch of 60 costs about as much as one vehicle:
+the time goes into per-step overhead, not arithmetic); later slider moves are dictionary look-ups. A psi typed
+into the box that falls between slider positions is simulated on its own (a few hundred ms) and cached too.
+
+Choices where the task left room:
+
+- Runs are short: synthetic scenarios last :data:`DURATION_S` (60 s at the model's rate), recorded events are cut
+  to their first 60 s, and each run starts after a warm-up of :data:`WARMUP_S` (30 s) behind a steady leader
+  (the library's 60 s default settles slow models better; 30 s leaves the gap drifting by well under 1 m/s here).
+- The slider moves psi as a factor of the training median in steps of 0.05 from 0.05 to 3; the box takes raw psi
+  in the same range (anything outside, zero or negative included, is refused with a message).
+- Minimum time-to-collision counts closing speeds above 1e-6 m/s and is capped at :data:`TTC_CAP_S` (100 s:
+  "no conflict"), as :mod:`editfollower.metrics` does.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from editfollower.checkpoint import load_checkpoint
+from editfollower.discourtesy import UNITS
+from editfollower.errors import EditFollowerError
+from editfollower.follower import Follower, SafetyConfig
+from editfollower.metrics import TTC_CAP
+from editfollower.sim.profiles import LeadProfile, from_event, make_profile
+from editfollower.sim.simulate import SimResult, simulate
+from editfollower.types import Event
+
+WARMUP_S = 30.0  # [s] warm-up behind a steady leader before each run
+DURATION_S = 60.0  # [s] longest run shown (synthetic scenarios; recorded events are cut to it)
+TTC_CAP_S = TTC_CAP  # [s] a larger TTC, or an opening gap, counts as no conflict
+FACTOR_STEP = 0.05  # slider step (factor of the training median)
+FACTOR_MIN, FACTOR_MAX = 0.05, 3.0  # allowed request, factor of the training median (slider and box)
+SLIDER_FACTORS: tuple[float, ...] = tuple(round(FACTOR_STEP * i, 2) for i in range(1, 61))  # 0.05 ... 3.00
+REFERENCE_FACTORS: tuple[float, float] = (0.5, 1.5)
+MOVING_SPEED = 1.0  # [m/s] time gaps count only above this speed (as simulate.summarize does)
+DEFAULT_RUN_DIR = Path("runs/fhwa")  # where `editfollower pipeline --out runs/fhwa` writes (cwd-relative)
+PREFERRED_RUN = "edit_lstm_idm_headway"  # the model the page opens with, when found
+GRID_CACHE_SIZE = 16  # (model, scenario) grids kept (60 runs each, ~2 MB per grid of 60 s)
+SINGLE_CACHE_SIZE = 128  # off-grid runs kept
+DEFAULT_SAFETY = SafetyConfig()  # the follower's default safety filter
+
+METRIC_HELP: dict[str, str] = {
+    "headway": "mean v/gap, the inverse time gap: higher follows closer",
+    "speed": "std(v)/mean(v) of the follower's speed",
+    "acceleration": "std(|a|)/mean(|a|) of the follower's acceleration",
+    "jerk": "std(|j|)/mean(|j|) of the follower's jerk",
+}
+
+
+# -- checkpoints ------------------------------------------------------------------------------------------------
+
+
+def _preference(path: Path) -> tuple[int, int, str]:
+    """Sort key: the preferred Edit_LSTM_IDM headway run first, then other Edit_ runs, then baselines; seed0
+    before other seeds."""
+    run = path.parent.name.lower()
+    kind = 0 if run == PREFERRED_RUN else 1 if run.startswith("edit_") else 2
+    seed = 0 if "seed0" in path.parts else 1
+    return kind, seed, str(path)
+
+
+def find_checkpoints(checkpoint: str | Path | None = None, cwd: str | Path | None = None) -> list[Path]:
+    """The checkpoints the page offers, preferred first.
+
+    Args:
+        checkpoint: a ``.pt`` file (offered alone), a directory (every ``model.pt`` below it, or every ``.pt`` if
+            it holds no ``model.pt``), or None: the run directory of the README's main command, ``runs/fhwa``
+            relative to ``cwd``.
+        cwd: where a relative ``runs/fhwa`` is looked for (default: the current directory).
+
+    Returns:
+        Paths, the ``edit_lstm_idm_headway`` run first, then other ``edit_`` runs, then baselines (seed0 first).
+
+    Raises:
+        EditFollowerError: the path does not exist, or no checkpoint is found (the message says how to train one).
+    """
+    base = Path.cwd() if cwd is None else Path(cwd)
+    how = "train one with `editfollower pipeline --out runs/fhwa`, or pass a checkpoint: `editfollower serve PATH`"
+    if checkpoint is None:
+        root = base / DEFAULT_RUN_DIR
+        if not root.is_dir():
+            raise EditFollowerError(f"no trained model: {root} does not exist; {how}")
+    else:
+        root = Path(checkpoint)
+        if not root.is_absolute():
+            root = base / root
+        if root.is_file():
+            return [root]
+        if not root.is_dir():
+            raise EditFollowerError(f"{checkpoint}: no such checkpoint file or run directory")
+    found = sorted(root.rglob("model.pt")) or sorted(root.rglob("*.pt"))
+    if not found:
+        raise EditFollowerError(f"no checkpoint (model.pt) under {root}; {how}")
+    return sorted(found, key=_preference)
+
+
+def checkpoint_labels(paths: Sequence[Path]) -> list[str]:
+    """Short, distinct labels: each run directory relative to what all share (``seed0/edit_lstm_idm_headway``)."""
+    paths = [Path(p) for p in paths]
+    if len(paths) == 1:
+        p = paths[0]
+        return [f"{p.parent.name}/{p.name}" if p.name != "model.pt" else p.parent.name or p.name]
+    import os
+
+    common = Path(os.path.commonpath([str(p.parent) for p in paths]))
+    labels = []
+    for p in paths:
+        rel = p.parent.relative_to(common) if p.parent != common else Path()
+        label = str(rel) if p.name == "model.pt" else str(rel / p.name)
+        labels.append(label if label not in ("", ".") else p.name)
+    return labels
+
+
+# -- scenarios ------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A lead-vehicle scenario the page offers: ``key`` (the picker's value), ``label``, and how to build it."""
+
+    key: str
+    label: str
+    build: Callable[[float], LeadProfile]  # dt [s] -> profile
+
+
+SYNTHETIC_SCENARIOS: tuple[Scenario, ...] = (
+    Scenario(
+        "sine",
+        "Sine wave: 20 ± 3 m/s, period 20 s",
+        lambda dt: make_profile("sine", dt, mean=20.0, amplitude=3.0, period_s=20.0, duration_s=DURATION_S),
+    ),
+    Scenario(
+        "stop_and_go",
+        "Stop-and-go: 15 m/s to a stop and back",
+        lambda dt: make_profile("stop_and_go", dt, duration_s=DURATION_S),
+    ),
+    Scenario(
+        "emergency_brake",
+        "Emergency brake: 30 m/s, -8 m/s² to a stop at 10 s",
+        lambda dt: make_profile("emergency_brake", dt),
+    ),
+    Scenario(
+        "cut_in",
+        "Cut-in at 10 s: gap halves, new leader 2 m/s slower",
+        lambda dt: make_profile("cut_in", dt),
+    ),
+)
+
+
+def event_scenarios(events: Sequence[Event]) -> list[Scenario]:
+    """One scenario per recorded event: its leader's speed, resampled to the model's rate, first 60 s."""
+
+    def builder(event: Event) -> Callable[[float], LeadProfile]:
+        return lambda dt: truncate(from_event(event, dt), DURATION_S)
+
+    return [
+        Scenario(f"event:{i}", f"Recorded: {e.event_id} ({e.duration:.0f} s)", builder(e)) for i, e in enumerate(events)
+    ]
+
+
+def truncate(profile: LeadProfile, duration_s: float) -> LeadProfile:
+    """The first ``duration_s`` [s] of ``profile`` (the whole profile if shorter)."""
+    n = max(2, round(duration_s / profile.dt))
+    if profile.n_steps <= n:
+        return profile
+    return LeadProfile(f"{profile.name} (first {duration_s:g} s)", profile.dt, profile.speed[:n], profile.gap_scale[:n])
+
+
+# -- one follower's run -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Trace:
+    """One follower's recorded run, T steps at ``dt``.
+
+    Attributes:
+        factor: requested psi as a factor of the training median (None: baseline). psi: raw psi (None: baseline).
+        lead_speed, speed: (T,) [m/s]. gap: (T,) [m] (NaN after a crash). time_gap: (T,) [s] (NaN below
+        0.1 m/s). acceleration, command: (T,) [m/s^2]. intervened, collided: (T,) bool.
+        interventions: safety-filter constraint -> steps it was applied.
+    """
+
+    factor: float | None
+    psi: float | None
+    dt: float
+    lead_speed: np.ndarray
+    speed: np.ndarray
+    gap: np.ndarray
+    time_gap: np.ndarray
+    acceleration: np.ndarray
+    command: np.ndarray
+    intervened: np.ndarray
+    collided: np.ndarray
+    interventions: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def time_s(self) -> np.ndarray:
+        """(T,) [s], 0 at the end of the warm-up."""
+        return np.arange(len(self.gap)) * self.dt
+
+
+def traces_of(result: SimResult) -> list[Trace]:
+    """The runs of ``result`` one vehicle each (independent followers, platoon size 1)."""
+    time_gap = result.time_gap
+    out = []
+    for i in range(result.n_vehicles):
+        factor, psi = float(result.psi_factor[i]), float(result.psi[i])
+        out.append(
+            Trace(
+                factor=None if math.isnan(factor) else factor,
+                psi=None if math.isnan(psi) else psi,
+                dt=result.dt,
+                lead_speed=result.lead_speed[i],
+                speed=result.speed[i],
+                gap=result.gap[i],
+                time_gap=time_gap[i],
+                acceleration=result.acceleration[i],
+                command=result.command[i],
+                intervened=result.intervened[i],
+                collided=result.collided[i],
+                interventions={name: int(count[i]) for name, count in result.interventions.items()},
+            )
+        )
+    return out
+
+
+def min_ttc(trace: Trace) -> float:
+    """Smallest time-to-collision gap / (v - v_lead) [s] over closing steps, capped at 100 s; 0 after a crash."""
+    if trace.collided.any():
+        return 0.0
+    closing = trace.speed - trace.lead_speed
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ttc = np.where(closing > 1e-6, np.maximum(trace.gap, 0.0) / np.maximum(closing, 1e-6), TTC_CAP_S)
+    ttc = ttc[np.isfinite(ttc)]
+    return float(min(ttc.min(), TTC_CAP_S)) if ttc.size else TTC_CAP_S
+
+
+def trace_summary(trace: Trace) -> dict[str, Any]:
+    """The page's numbers for one run: mean and min time gap [s] (above 1 m/s), min gap [m], min TTC [s],
+    safety-filter interventions (steps, total and per constraint), collision."""
+    moving = (trace.speed > MOVING_SPEED) & np.isfinite(trace.time_gap)
+    gaps = trace.gap[np.isfinite(trace.gap)]
+    return {
+        "factor": trace.factor,
+        "psi": trace.psi,
+        "mean_time_gap_s": float(trace.time_gap[moving].mean()) if moving.any() else None,
+        "min_time_gap_s": float(trace.time_gap[moving].min()) if moving.any() else None,
+        "mean_gap_m": float(gaps.mean()) if gaps.size else None,
+        "min_gap_m": float(gaps.min()) if gaps.size else None,
+        "min_ttc_s": min_ttc(trace),
+        "interventions": int(sum(trace.interventions.values())),
+        "interventions_by_constraint": dict(trace.interventions),
+        "collided": bool(trace.collided.any()),
+    }
+
+
+def trajectory_frame(traces: Sequence[tuple[str, Trace]]) -> pd.DataFrame:
+    """Runs as one long table (one row per run x step), for the CSV download; ``traces`` are (run label, run)."""
+    frames = []
+    for label, t in traces:
+        frames.append(
+            pd.DataFrame(
+                {
+                    "run": label,
+                    "psi": np.nan if t.psi is None else t.psi,
+                    "psi_factor": np.nan if t.factor is None else t.factor,
+                    "time_s": np.round(t.time_s, 6),
+                    "lead_speed_mps": t.lead_speed,
+                    "speed_mps": t.speed,
+                    "gap_m": t.gap,
+                    "time_gap_s": t.time_gap,
+                    "acceleration_mps2": t.acceleration,
+                    "command_mps2": t.command,
+                    "filter_intervened": t.intervened,
+                    "collided": t.collided,
+                }
+            )
+        )
+    return pd.concat(frames, ignore_index=True)
+
+
+# -- models and the cache -----------------------------------------------------------------------------------------
+
+
+@dataclass
+class LoadedModel:
+    """A checkpoint ready to drive: its follower (stateful: use it under ``lock``) and what the page shows."""
+
+    path: Path
+    follower: Follower
+    name: str
+    metric: str | None
+    unit: str
+    psi_median: float | None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def conditioned(self) -> bool:
+        """Has a discourtesy knob (an ``Edit_`` model)."""
+        return self.metric is not None
+
+
+def factor_key(factor: float | None) -> float | None:
+    """Cache key of a factor (rounded to 1e-6, so 0.1 + 0.2 and 0.3 meet)."""
+    return None if factor is None else round(float(factor), 6)
+
+
+def check_psi(psi: Any, psi_median: float, unit: str) -> float:
+    """The factor of the training median for a typed psi [metric units], or a readable error.
+
+    Raises:
+        EditFollowerError: not a number, or outside FACTOR_MIN..FACTOR_MAX times the median.
+    """
+    try:
+        value = float(psi)
+    except (TypeError, ValueError):
+        raise EditFollowerError(f"enter psi as a number (in {unit})") from None
+    low, high = FACTOR_MIN * psi_median, FACTOR_MAX * psi_median
+    if not (math.isfinite(value) and low - 1e-12 <= value <= high + 1e-12):
+        raise EditFollowerError(
+            f"psi {psi} {unit} is out of range: enter a value from {low:.4g} to {high:.4g} {unit} "
+            f"({FACTOR_MIN:g} to {FACTOR_MAX:g} × the training median {psi_median:.4g} {unit})"
+        )
+    return value / psi_median
+
+
+class Explorer:
+    """Models, scenarios and cached runs behind the page; safe to call from the server's threads.
+
+    Args:
+        checkpoints: checkpoint paths, loaded on first use (a missing or corrupt one raises then, naming it).
+        events: recorded events offered as scenarios.
+        warmup_s: warm-up before each run [s]. safety: the follower's safety filter (None: off).
+    """
+
+    def __init__(
+        self,
+        checkpoints: Sequence[str | Path],
+        events: Sequence[Event] = (),
+        *,
+        warmup_s: float = WARMUP_S,
+        safety: SafetyConfig | None = DEFAULT_SAFETY,
+    ) -> None:
+        self.checkpoints = [Path(p) for p in checkpoints]
+        self.labels = checkpoint_labels(self.checkpoints) if self.checkpoints else []
+        self.scenarios: dict[str, Scenario] = {s.key: s for s in (*SYNTHETIC_SCENARIOS, *event_scenarios(events))}
+        self.warmup_s = float(warmup_s)
+        self.safety = safety
+        self._models: dict[int, LoadedModel] = {}
+        self._grids: OrderedDict[tuple[int, str], dict[float | None, Trace]] = OrderedDict()
+        self._singles: OrderedDict[tuple[int, str, float | None], Trace] = OrderedDict()
+        self._lock = threading.Lock()  # guards the dictionaries and model loading
+
+    def model(self, index: int) -> LoadedModel:
+        """The model of checkpoint ``index`` (loaded once).
+
+        Raises:
+            EditFollowerError: no such index, or the file is missing, corrupt or not a checkpoint.
+        """
+        with self._lock:
+            if index in self._models:
+                return self._models[index]
+            if not 0 <= index < len(self.checkpoints):
+                raise EditFollowerError(f"no model number {index}: {len(self.checkpoints)} checkpoint(s) loaded")
+            path = self.checkpoints[index]
+            checkpoint = load_checkpoint(path)
+            follower = Follower.load(checkpoint, safety=self.safety)
+            metric = follower.metric
+            loaded = LoadedModel(
+                path=path,
+                follower=follower,
+                name=follower.name,
+                metric=metric,
+                unit=UNITS.get(metric, "-") if metric else "",
+                psi_median=follower.psi_median,
+            )
+            self._models[index] = loaded
+            return loaded
+
+    def profile(self, key: str, dt: float) -> LeadProfile:
+        """The lead profile of scenario ``key`` at step ``dt`` [s]."""
+        if key not in self.scenarios:
+            raise EditFollowerError(f"unknown scenario {key!r}")
+        return self.scenarios[key].build(dt)
+
+    def _grid(self, index: int, key: str) -> dict[float | None, Trace]:
+        """Every slider position of (model, scenario), simulated in one batch (None-keyed for a baseline)."""
+        with self._lock:
+            if (index, key) in self._grids:
+                self._grids.move_to_end((index, key))
+                return self._grids[(index, key)]
+        model = self.model(index)
+        with model.lock:
+            with self._lock:  # another thread may have built it while this one waited
+                if (index, key) in self._grids:
+                    return self._grids[(index, key)]
+            profile = self.profile(key, model.follower.dt)
+            factors = list(SLIDER_FACTORS) if model.conditioned else None
+            result = simulate(model.follower, profile, factors=factors, warmup_s=self.warmup_s)
+        traces = traces_of(result)
+        grid = {factor_key(t.factor): t for t in traces}
+        with self._lock:
+            self._grids[(index, key)] = grid
+            while len(self._grids) > GRID_CACHE_SIZE:
+                self._grids.popitem(last=False)
+        return grid
+
+    def trace(self, index: int, key: str, factor: float | None) -> Trace:
+        """The run of model ``index`` behind scenario ``key`` at ``factor`` x the training median (None: the
+        baseline's only run). Slider positions come from the batched grid; other factors are simulated alone."""
+        grid = self._grid(index, key)
+        model = self.model(index)
+        if not model.conditioned:
+            return grid[None]
+        if factor is None:
+            raise EditFollowerError(f"{model.name} has a discourtesy knob: give a psi factor")
+        wanted = factor_key(factor)
+        if wanted in grid:
+            return grid[wanted]
+        cache_key = (index, key, wanted)
+        with self._lock:
+            if cache_key in self._singles:
+                return self._singles[cache_key]
+        with model.lock:
+            profile = self.profile(key, model.follower.dt)
+            result = simulate(model.follower, profile, factors=[float(factor)], warmup_s=self.warmup_s)
+        trace = traces_of(result)[0]
+        with self._lock:
+            self._singles[cache_key] = trace
+            while len(self._singles) > SINGLE_CACHE_SIZE:
+                self._singles.popitem(last=False)
+        return trace
+
+    def references(self, index: int, key: str) -> list[Trace]:
+        """The 0.5x and 1.5x runs (none for a baseline)."""
+        if not self.model(index).conditioned:
+            return []
+        return [self.trace(index, key, f) for f in REFERENCE_FACTORS]
