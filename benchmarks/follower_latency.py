@@ -1,15 +1,22 @@
 """Control latency of ``Follower.step`` and batched simulation throughput (run by hand; prints figures).
 
 - Latency: one vehicle (batch 1), CPU, one torch thread, safety filter on; every step timed on its own; the
-  median and the 99th percentile, next to the model's own ``step`` alone (what the Follower adds is the
-  difference: input checks, the rolling history, re-begins every training horizon, the filter).
+  median and the 99th percentile (the 99th includes the re-begin every training horizon: about 1 step in 110),
+  next to the model's own generic ``step`` and, where the model has one, its fused inference step
+  (``fused_begin(...).forward``) alone: what the Follower adds is the difference (input checks, the rolling
+  history, re-begins, the filter).
 - Throughput: :func:`~editfollower.sim.simulate.simulate` of 1024 followers (psi factors 0.5 ... 1.5; a
-  baseline: one platoon of 1024) behind a sine leader, physics and filter included, in vehicle-steps per second.
+  baseline: one platoon of 1024) behind a sine leader, physics and filter included, in vehicle-steps per second;
+  with the default re-begin every training horizon and, for the recurrent models, with ``refresh_s=inf``
+  (re-begun only when psi changes: see the Follower docstring for what that changes); the best of
+  ``--repeats`` runs.
+- ``--generic`` adds the same figures with ``Follower(fused=False)`` (the model's generic ``step``), measured in
+  the same process, for a before/after on the same (possibly busy) machine.
 
 Without ``--checkpoint`` the models are untrained, at the default sizes (hidden 64; timing does not depend on
 the weights). Usage::
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/follower_latency.py [--checkpoint model.pt ...]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/follower_latency.py [--checkpoint model.pt ...] [--generic]
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ import torch
 
 from editfollower.checkpoint import load_checkpoint
 from editfollower.follower import Follower
-from editfollower.models import ModelConfig, build_model
+from editfollower.models import CarFollowingModel, ModelConfig, build_model
 from editfollower.sim.profiles import sine
 from editfollower.sim.simulate import simulate
 from editfollower.synthetic import idm_population
@@ -34,9 +41,11 @@ DEFAULT_MODELS = [
     ModelConfig("transformer", conditioned=True, metric="headway"),
     ModelConfig("idm"),
 ]
+WARMUP_STEPS = 200
+RECURRENT = ("lstm", "lstm_idm")  # models whose decoder state can run on without a re-begin
 
 
-def untrained_models() -> list:
+def untrained_models() -> list[CarFollowingModel]:
     """Default-size models with standardization from synthetic drivers."""
     events, _ = idm_population(16, seed=0)
     normalization = Normalization.fit(make_windows(events))
@@ -54,50 +63,83 @@ def scripted_state(steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def step_latency(follower: Follower, steps: int) -> np.ndarray:
-    """(steps,) seconds of each ``Follower.step`` call at batch 1, after a warm-up."""
-    gap, v_ego, v_lead = (x.tolist() for x in scripted_state(steps + 200))
-    for k in range(200):
+    """(steps,) seconds of each ``Follower.step`` call at batch 1 (plain floats in), after a warm-up."""
+    gap, v_ego, v_lead = (x.tolist() for x in scripted_state(steps + WARMUP_STEPS))
+    for k in range(WARMUP_STEPS):
         follower.step(gap[k], v_ego[k], v_lead[k])
     out = np.empty(steps)
     clock = time.perf_counter
     for k in range(steps):
-        i = k + 200
+        i = k + WARMUP_STEPS
         start = clock()
         follower.step(gap[i], v_ego[i], v_lead[i])
         out[k] = clock() - start
     return out
 
 
-def model_step_latency(follower: Follower, steps: int) -> np.ndarray:
-    """(steps,) seconds of the model's own ``step`` at batch 1 (no checks, no filter, no re-begin)."""
+def model_step_latency(follower: Follower, steps: int, fused: bool) -> np.ndarray | None:
+    """(steps,) seconds of the model's own step at batch 1 (no checks, no filter, no re-begin timed): the
+    generic ``step``, or with ``fused`` the fused step's ``forward`` (None if the model has no fused path)."""
     model = follower.model
-    history = torch.tensor([[30.0, 20.0, 20.0, 0.0]]).repeat(1, follower.history_steps, 1).unsqueeze(0)[0]
+    if fused and not callable(getattr(model, "fused_begin", None)):
+        return None
+    history = torch.tensor([[30.0, 20.0, 20.0, 0.0]]).repeat(follower.history_steps, 1).unsqueeze(0)
     psi = torch.tensor([follower.psi_median]) if follower.conditioned else None
     observation = torch.tensor([[30.0, 20.0, 20.0, 0.0]])
+    horizon = min(follower.refresh_steps, 110)
+
+    def begin():
+        return model.fused_begin(history, psi, horizon) if fused else model.begin(history, psi)
+
     out = np.empty(steps)
+    clock = time.perf_counter
     with torch.inference_mode():
-        state = model.begin(history, psi)
+        state = begin()
         for k in range(steps):
-            if k % follower.refresh_steps == 0:  # keep the transformer inside its position table
-                state = model.begin(history, psi)
-            start = time.perf_counter()
-            _, state = model.step(state, observation)
-            out[k] = time.perf_counter() - start
+            if k % horizon == 0:  # keep the transformer inside its position table
+                state = begin()
+            start = clock()
+            if fused:
+                state.forward(k % horizon, observation)
+            else:
+                _, state = model.step(state, observation)
+            out[k] = clock() - start
     return out
 
 
-def throughput(follower: Follower, batch: int, steps: int) -> float:
+def throughput(follower: Follower, batch: int, steps: int, repeats: int = 1) -> float:
     """Vehicle-steps per second of a batched simulation (physics and filter included, no warm-up): ``batch``
     independent followers at psi factors 0.5 ... 1.5, or for a baseline (no knob) one platoon of ``batch``
-    vehicles (the same work per step)."""
+    vehicles (the same work per step). The best of ``repeats`` runs (the least disturbed on a busy machine)."""
     profile = sine(follower.dt, duration_s=steps * follower.dt)
-    start = time.perf_counter()
-    if follower.conditioned:
-        result = simulate(follower, profile, factors=np.linspace(0.5, 1.5, batch), warmup_s=0.0)
-    else:
-        result = simulate(follower, profile, platoon_size=batch, warmup_s=0.0)
-    elapsed = time.perf_counter() - start
-    return result.n_vehicles * profile.n_steps / elapsed
+    best = 0.0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        if follower.conditioned:
+            result = simulate(follower, profile, factors=np.linspace(0.5, 1.5, batch), warmup_s=0.0)
+        else:
+            result = simulate(follower, profile, platoon_size=batch, warmup_s=0.0)
+        best = max(best, result.n_vehicles * profile.n_steps / (time.perf_counter() - start))
+    return best
+
+
+def _ms(x: np.ndarray | None, q: float = 50.0) -> str:
+    return "-" if x is None else f"{np.percentile(x, q) * 1e3:.3f}"
+
+
+def measure(model: CarFollowingModel, args: argparse.Namespace, fused: bool) -> list[str]:
+    """One table row: batch-1 latencies [ms] and batch-N throughputs [vehicle-steps/s] of one configuration."""
+    follower = Follower(model, fused=fused)
+    latency = step_latency(follower, args.steps)
+    generic = model_step_latency(follower, args.steps, fused=False)
+    fused_step = model_step_latency(follower, args.steps, fused=True) if fused else None
+    rate = throughput(Follower(model, fused=fused), args.batch, args.sim_steps, args.repeats)
+    rate_inf = "-"
+    if model.config.name in RECURRENT:
+        endless = Follower(model, fused=fused, refresh_steps=10**9)  # Follower.load(refresh_s=math.inf)
+        rate_inf = f"{throughput(endless, args.batch, args.sim_steps, args.repeats):.3g}"
+    name = model.config.display_name + ("" if fused else " (generic)")
+    return [name, _ms(latency), _ms(latency, 99), _ms(generic), _ms(fused_step), f"{rate:.3g}", rate_inf]
 
 
 def main() -> None:
@@ -105,24 +147,21 @@ def main() -> None:
     parser.add_argument("--checkpoint", nargs="*", default=[], help="checkpoints to time (default: untrained models)")
     parser.add_argument("--steps", type=int, default=5000, help="timed steps at batch 1 (5000)")
     parser.add_argument("--batch", type=int, default=1024, help="vehicles in the throughput run (1024)")
-    parser.add_argument("--sim-steps", type=int, default=300, help="steps of the throughput run (300)")
+    parser.add_argument("--sim-steps", type=int, default=330, help="steps of the throughput run (330: 3 re-begins)")
+    parser.add_argument("--repeats", type=int, default=3, help="throughput runs, the best reported (3)")
+    parser.add_argument("--generic", action="store_true", help="also time Follower(fused=False)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     models = [load_checkpoint(path).model for path in args.checkpoint] if args.checkpoint else untrained_models()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread, CPU")
-    print(
-        f"{'model':<18} {'step p50 [ms]':>14} {'step p99 [ms]':>14} {'model.step p50':>15} "
-        f"{'batch ' + str(args.batch) + ' [veh-steps/s]':>26}"
-    )
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread, CPU; latency in ms at batch 1")
+    header = ["model", "step p50", "step p99", "model.step p50", "fused p50"]
+    header += [f"batch {args.batch} [veh-steps/s]", f"batch {args.batch}, refresh inf"]
+    widths = [28, 9, 9, 15, 10, 26, 22]
+    print(" ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(zip(header, widths, strict=True))))
     for model in models:
-        follower = Follower(model)
-        latency = step_latency(follower, args.steps)
-        bare = model_step_latency(follower, args.steps)
-        rate = throughput(Follower(model), args.batch, args.sim_steps)
-        print(
-            f"{model.config.display_name:<18} {np.median(latency) * 1e3:>14.3f} "
-            f"{np.percentile(latency, 99) * 1e3:>14.3f} {np.median(bare) * 1e3:>15.3f} {rate:>26.3g}"
-        )
+        for fused in (True, False) if args.generic else (True,):
+            row = measure(model, args, fused)
+            print(" ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths, strict=True))))
 
 
 if __name__ == "__main__":

@@ -72,7 +72,9 @@ def scripted(n: int, steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray,
 
 def test_load_reads_rate_history_and_horizon_from_the_checkpoint(checkpoints, normalization, tmp_path):
     follower = Follower.load(checkpoints["Edit_LSTM_IDM"])
-    assert (follower.dt, follower.history_steps, follower.refresh_steps) == (0.1, 40, 110)
+    # a per-step LSTM_IDM's state runs on (re-begun only when psi changes); the transformer re-begins every horizon
+    assert (follower.dt, follower.history_steps, follower.refresh_steps) == (0.1, 40, 10**9)
+    assert Follower.load(checkpoints["Edit_Transformer"]).refresh_steps == 110
     assert follower.psi == pytest.approx(normalization.psi_median["headway"])
     assert follower.psi_factor == 1.0
     payload = checkpoint_payload(make_model(EDIT_LSTM_IDM, normalization), {"hz": 25.0, "history_s": 2.0}, "x")
@@ -350,3 +352,78 @@ def test_the_filter_never_lets_an_aggressive_controller_collide(v, v_leader, ext
         ego, lead = ego_next, lead_next
         assert float(gap) >= config.standstill_gap - 1e-6
     assert safety.counts["infeasible"][0] == 0
+
+
+# -- the fused inference path: the commands of the generic model.step ----------------------------------------------
+
+FUSED_CONFIGS = [
+    EDIT_LSTM_IDM,
+    ModelConfig("lstm_idm", conditioned=True, metric="speed", hidden=8, idm_per_step=False),
+    ModelConfig("lstm", conditioned=True, metric="headway", hidden=8),
+    ModelConfig("lstm", hidden=8),
+]
+
+
+def _run_follower(follower: Follower, gap: np.ndarray, v_ego: np.ndarray, v_lead: np.ndarray, scalars: bool):
+    """Commands (steps, N) of ``follower`` for scripted states; batch 1 through plain floats if ``scalars``."""
+    if scalars:
+        return np.array(
+            [[follower.step(float(gap[k, 0]), float(v_ego[k, 0]), float(v_lead[k, 0]))] for k in range(len(gap))]
+        )
+    return np.stack([follower.step(gap[k], v_ego[k], v_lead[k]) for k in range(len(gap))])
+
+
+@pytest.mark.parametrize("config", FUSED_CONFIGS, ids=lambda c: f"{c.display_name}{'' if c.idm_per_step else '_event'}")
+@pytest.mark.parametrize("n", [1, 3])
+def test_the_fused_path_gives_the_commands_of_the_generic_step(normalization, config, n):
+    """Across re-begins (every 1.2 s, so the step index restarts several times) and a change of psi mid-run, with
+    the filter off so that nothing masks a difference; batch 1 through the plain-float path, batch 3 as arrays."""
+    model = make_model(config, normalization, seed=1)
+    gap, v_ego, v_lead = scripted(n, 50, seed=7)
+    runs = {}
+    for fused in (True, False):
+        follower = Follower(model, refresh_steps=12, safety=None, fused=fused)
+        assert follower.fused is fused
+        if follower.conditioned:
+            follower.set_discourtesy(factor=np.linspace(0.6, 1.4, n) if n > 1 else 0.7)
+        first = _run_follower(follower, gap[:31], v_ego[:31], v_lead[:31], scalars=n == 1)
+        if follower.conditioned:
+            follower.set_discourtesy(factor=1.3)  # re-begins at the next step, mid-way between refreshes
+        runs[fused] = np.concatenate([first, _run_follower(follower, gap[31:], v_ego[31:], v_lead[31:], n == 1)])
+    assert np.isfinite(runs[True]).all() and np.abs(np.diff(runs[True], axis=0)).max() > 1e-3  # the model acts
+    np.testing.assert_allclose(runs[True], runs[False], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("config", FUSED_CONFIGS[:3], ids=["per_step", "per_event", "lstm"])
+def test_a_fused_step_under_inference_mode_matches_model_step_and_keeps_nothing(normalization, config):
+    model = make_model(config, normalization, seed=2)
+    gap, v_ego, v_lead = scripted(4, 30, seed=8)
+    history = torch.tensor(
+        np.stack([gap[:20], v_lead[:20], v_ego[:20], v_lead[:20] - v_ego[:20]], -1), dtype=torch.float32
+    )
+    history = history.transpose(0, 1).contiguous()  # (4, 20, 4)
+    psi = torch.tensor([0.5, 0.8, 1.1, 1.6]) * float(normalization.psi_median[config.metric])
+    with torch.inference_mode():
+        step = model.fused_begin(history, psi, 10)
+        state = model.begin(history, psi)
+        for k in range(10):
+            i = 20 + k
+            observation = torch.tensor(
+                np.stack([gap[i], v_lead[i], v_ego[i], v_lead[i] - v_ego[i]], -1), dtype=torch.float32
+            )
+            fused = step.forward(k, observation)
+            generic, state = model.step(state, observation)
+            torch.testing.assert_close(fused, generic, rtol=0, atol=1e-5)
+    assert step.need_grad is False  # nothing kept for a backward
+    assert not getattr(step, "saved", []) and not getattr(step, "observations", [])
+
+
+def test_models_without_a_fused_path_and_a_declining_fused_begin_take_the_generic_step(normalization, models):
+    assert not Follower(models["Edit_Transformer"]).fused and not Follower(models["IDM"]).fused
+    model = make_model(ModelConfig("lstm", hidden=8), normalization, seed=3)
+    gap, v_ego, v_lead = scripted(2, 25, seed=9)
+    generic = _run_follower(Follower(model, refresh_steps=10, fused=False), gap, v_ego, v_lead, scalars=False)
+    model.fused_begin = lambda history, psi, horizon: None  # rollout's protocol: None declines the fused path
+    declined = Follower(model, refresh_steps=10)
+    assert declined.fused
+    np.testing.assert_array_equal(_run_follower(declined, gap, v_ego, v_lead, scalars=False), generic)

@@ -3,9 +3,9 @@
 The controller sees, at every step of the model's rate ``dt`` (1 / the training ``hz``), the gap to its leader
 [m], its own speed and the leader's speed [m/s], and returns an acceleration command [m/s^2]. It drives the
 model through the model's own :class:`~editfollower.physics.Policy` methods (``begin`` over a history, ``step``
-per observation), exactly as training's closed loop does; the vehicle dynamics are not here (the simulator uses
-:mod:`editfollower.physics`). N vehicles are controlled at once: every argument is a scalar or an array of
-shape (N,), and scalars in give a scalar out.
+per observation) or their fused equivalent, exactly as training's closed loop does; the vehicle dynamics are not
+here (the simulator uses :mod:`editfollower.physics`). N vehicles are controlled at once: every argument is a
+scalar or an array of shape (N,), and scalars in give a scalar out.
 
 Choices where the task left room (each also documented where it is implemented):
 
@@ -14,12 +14,25 @@ Choices where the task left room (each also documented where it is implemented):
   ``history_s``); pass a recorded ``history`` to start from real context instead.
 - **Long runs** (the transformer's KV cache and positions cover the history plus the decoded steps; every model
   was trained on horizons of ``horizon_s``): the follower keeps a rolling window of its last H observations and
-  re-begins the model from it every ``refresh_s`` (default: the training horizon, 11 s = 110 steps), so every
-  model runs within the length it was trained on, and the transformer never passes its position table. A
-  change of discourtesy re-begins the model at the next step too (psi conditions the encoder). A re-begin
-  swaps the decoder's state for the encoder's, so the command may step slightly there (measured on a tiny
-  trained Edit_LSTM_IDM behind a sine leader: largest jerk 0.74 m/s^3 with re-begins, 0.14 without, gaps
-  within 0.03 m); ``refresh_s=math.inf`` keeps an LSTM's state instead, beyond the horizon it was trained on.
+  re-begins the model from it every ``refresh_s``. Default: never for the recurrent models that re-estimate
+  their command every step (``lstm``, per-step ``lstm_idm``: their state just runs on, as in training), the
+  training horizon (11 s = 110 steps) for the others (the transformer never passes its position table, and a
+  per-event ``lstm_idm`` re-picks its IDM parameters from the recent past). A change of discourtesy re-begins
+  the model at the next step too (psi conditions the encoder). Why not re-begin the LSTMs, what that changes,
+  measured on the ten LSTM-family checkpoints of a one-seed FHWA benchmark (hidden 64, 30 epochs; 120 s behind
+  a 20 +- 3 m/s sine leader after a 60 s warm-up, psi factors 0.5 ... 1.5): a re-begin swaps the decoder's state
+  for the encoder's, and the command steps there: the largest jerk was 2-10 m/s^3 with re-begins (at the
+  filter's 10 m/s^3 bound for 6 of 10, which then intervened in up to 88 of 6000 vehicle-steps) and 0.1-1.5
+  without (no interventions); the RMS jerk was 1.5-6.6 times lower without; no collisions either way. The
+  runs differ by up to 6 m in gap (14 m behind stop-and-go); the mean time gap per psi factor moved by at most
+  0.04 s for 5 of 8 Edit_ models, 0.07 s for one and 0.2 s for two. It also saves the encoder pass of every
+  re-begin (about a fifth of a batched simulation's time for the LSTM models).
+- **Inference path**: a model that offers one (``fused_begin``, the :class:`~editfollower.physics.FusedStep` of
+  training's fused rollout: psi folded into biases, stacked weights) is driven through it under
+  ``torch.inference_mode`` (nothing kept for a backward), the step index counting the steps since the last
+  begin; the same commands as its generic ``step`` to float rounding (tested within 1e-5), with fewer tensor
+  ops (at batch 1 about 2.3 times faster for Edit_LSTM_IDM, 1.7 for Edit_LSTM). ``fused=False`` drives the
+  generic ``begin`` / ``step``.
 - **Baselines** have no knob: ``set_discourtesy`` on one raises :class:`~editfollower.errors.EditFollowerError`.
 
 Safety filter (:class:`SafetyFilter`, on by default, :class:`SafetyConfig` for its numbers), applied to the
@@ -255,6 +268,8 @@ class Follower:
     Attributes:
         model: the model (eval mode). dt: control period [s]. history_steps: H, the encoder history length.
         refresh_steps: steps between re-begins from the rolling history. filter: the safety filter or None.
+        fused: whether the model is driven through its fused inference path (``fused_begin``, see
+            :class:`~editfollower.physics.FusedStep`) rather than the generic ``begin`` / ``step``.
         metric: the psi metric of an ``Edit_`` model (None for a baseline). psi_median: the training median
             of that metric (the default request; None for a baseline). name: the model's display name.
     """
@@ -267,6 +282,7 @@ class Follower:
         history_steps: int = round(HISTORY_S * HZ),
         refresh_steps: int = round(HORIZON_S * HZ),
         safety: SafetyConfig | None = SafetyConfig(),
+        fused: bool = True,
     ) -> None:
         if not (dt > 0 and math.isfinite(dt)):
             raise EditFollowerError(f"follower: dt must be a positive number of seconds, got {dt}")
@@ -277,6 +293,8 @@ class Follower:
         self.history_steps = int(history_steps)
         self.refresh_steps = int(min(refresh_steps, _position_budget(model, history_steps)))
         self.filter = None if safety is None else SafetyFilter(safety, dt)
+        # the model's fused inference path (psi folded into biases, stacked weights): the numbers of its step
+        self.fused = bool(fused) and callable(getattr(model, "fused_begin", None))
         self.name = model.config.display_name
         self.conditioned = bool(model.config.conditioned)
         self.metric = model.config.metric if self.conditioned else None
@@ -293,6 +311,7 @@ class Follower:
         *,
         safety: SafetyConfig | None = SafetyConfig(),
         refresh_s: float | None = None,
+        fused: bool = True,
     ) -> Follower:
         """A follower from a checkpoint file (or a loaded :class:`~editfollower.checkpoint.Checkpoint`).
 
@@ -300,20 +319,24 @@ class Follower:
             checkpoint: path of a ``.pt`` checkpoint, or a loaded one.
             safety: the safety filter's numbers; None switches the filter off (the command is then only bounded
                 by the physics' +-ACCEL_LIMIT).
-            refresh_s: re-begin the model from its rolling history every ``refresh_s`` seconds; default the
-                training horizon (``horizon_s``); ``math.inf`` never (the transformer is still re-begun before
-                its position table ends).
+            refresh_s: re-begin the model from its rolling history every ``refresh_s`` seconds; ``math.inf``
+                never (the transformer is still re-begun before its position table ends). Default: never for
+                ``lstm`` and per-step ``lstm_idm`` (smoother and faster, see the module docstring), the training
+                horizon (``horizon_s``) for the others.
+            fused: drive the model through its fused inference path when it has one (the same commands as its
+                generic ``step`` to float rounding, with fewer tensor ops); False: always ``step``.
         """
         ck = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
         train = ck.train_config or {}
         hz = float(train.get("hz", HZ))
         history = max(1, round(float(train.get("history_s", HISTORY_S)) * hz))
         if refresh_s is None:
-            refresh_s = float(train.get("horizon_s", HORIZON_S))
+            runs_on = ck.config.name == "lstm" or (ck.config.name == "lstm_idm" and ck.config.idm_per_step)
+            refresh_s = math.inf if runs_on else float(train.get("horizon_s", HORIZON_S))
         if not refresh_s > 0:
             raise EditFollowerError(f"follower: refresh_s must be positive, got {refresh_s}")
         refresh = 10**9 if math.isinf(refresh_s) else max(1, round(refresh_s * hz))
-        return cls(ck.model, dt=1.0 / hz, history_steps=history, refresh_steps=refresh, safety=safety)
+        return cls(ck.model, dt=1.0 / hz, history_steps=history, refresh_steps=refresh, safety=safety, fused=fused)
 
     # -- the knob ---------------------------------------------------------------------------------------------
 
@@ -372,7 +395,8 @@ class Follower:
                 ``[gap, v_leader, v_follower, dv]`` in Feature order, oldest first, its last row the state the
                 first :meth:`step` observes. H' != H is padded at the front (first row repeated) or cut to H.
         """
-        self._state: Any = None
+        self._state: Any = None  # the fused step, or the model's generic recurrent state
+        self._stepping_fused = False
         self._n: int | None = None
         self._steps = 0  # steps since the last begin
         self._psi_changed = False
@@ -451,59 +475,73 @@ class Follower:
         """
         if type(gap) in _FLOATS and type(v_ego) in _FLOATS and type(v_lead) in _FLOATS and self._n in (None, 1):
             return self._step_one(float(gap), float(v_ego), float(v_lead))
-        gap_a, ego_a, lead_a = _as_vector("gap", gap), _as_vector("v_ego", v_ego), _as_vector("v_lead", v_lead)
-        try:
-            gap_a, ego_a, lead_a = np.broadcast_arrays(gap_a, ego_a, lead_a)
-        except ValueError:
-            raise ObservationError(
-                f"gap, v_ego and v_lead shapes {gap_a.shape}, {ego_a.shape}, {lead_a.shape} do not broadcast"
-            ) from None
-        _check_values("gap", gap_a)
-        _check_values("v_ego", ego_a)
-        _check_values("v_lead", lead_a)
-        given = gap_a.shape[0] if gap_a.ndim else None
-        if self._n is None:
-            self._allocate(given or (len(self._psi) if self._psi.ndim == 1 else 1))
-        elif given is not None and given != self._n:
-            raise ObservationError(f"observations for {given} vehicles, but the follower drives {self._n}")
-        shape = (self._n,)
-        gap_a, ego_a, lead_a = (np.broadcast_to(x, shape) for x in (gap_a, ego_a, lead_a))
+        gap_a, ego_a, lead_a, given = self._observations(gap, v_ego, v_lead)
         obs = self._obs_np
         obs[:, Feature.GAP] = gap_a
         obs[:, Feature.V_LEADER] = lead_a
         obs[:, Feature.V_FOLLOWER] = ego_a
         obs[:, Feature.DV] = lead_a - ego_a
-        out = self._command().numpy().astype(np.float64)
+        with torch.inference_mode():
+            out = self._command().numpy().astype(np.float64)
         if self.filter is not None:
             out = self.filter(gap_a, ego_a, lead_a, out)
         else:
-            out = np.clip(out, -ACCEL_LIMIT, ACCEL_LIMIT)
+            out = np.clip(out, -ACCEL_LIMIT, ACCEL_LIMIT, out=out)
         return out if given is not None or self._n > 1 else float(out[0])
+
+    def _observations(self, gap: Any, v_ego: Any, v_lead: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, int | None]:
+        """The checked observations as float64 (N,) arrays (allocating the buffers at the first step), and the
+        number of vehicles they gave (None: all scalars)."""
+        gap_a, ego_a, lead_a = _as_vector("gap", gap), _as_vector("v_ego", v_ego), _as_vector("v_lead", v_lead)
+        if not (gap_a.ndim == ego_a.ndim == lead_a.ndim == 1 and len(gap_a) == len(ego_a) == len(lead_a)):
+            try:  # scalars or mixed shapes (the simulator's (N,) arrays skip np.broadcast_arrays' cost)
+                gap_a, ego_a, lead_a = np.broadcast_arrays(gap_a, ego_a, lead_a)
+            except ValueError:
+                raise ObservationError(
+                    f"gap, v_ego and v_lead shapes {gap_a.shape}, {ego_a.shape}, {lead_a.shape} do not broadcast"
+                ) from None
+        for name, array in (("gap", gap_a), ("v_ego", ego_a), ("v_lead", lead_a)):
+            # two reductions, no temporaries: min is NaN (and fails >= 0) if any value is NaN
+            if array.size and not (array.min() >= 0.0 and array.max() < math.inf):
+                _check_values(name, array)
+        given = gap_a.shape[0] if gap_a.ndim else None
+        if self._n is None:
+            self._allocate(given or (len(self._psi) if self._psi.ndim == 1 else 1))
+        elif given is not None and given != self._n:
+            raise ObservationError(f"observations for {given} vehicles, but the follower drives {self._n}")
+        if given is None or self._n != given:
+            shape = (self._n,)
+            gap_a, ego_a, lead_a = (np.broadcast_to(x, shape) for x in (gap_a, ego_a, lead_a))
+        return gap_a, ego_a, lead_a, given
 
     def _step_one(self, gap: float, v_ego: float, v_lead: float) -> float:
         """:meth:`step` for one vehicle given plain floats: the same numbers with less per-call overhead."""
-        for name, value in (("gap", gap), ("v_ego", v_ego), ("v_lead", v_lead)):
-            if not (value >= 0 and math.isfinite(value)):
+        if not (0.0 <= gap < math.inf and 0.0 <= v_ego < math.inf and 0.0 <= v_lead < math.inf):  # NaN fails too
+            for name, value in (("gap", gap), ("v_ego", v_ego), ("v_lead", v_lead)):
                 _check_values(name, np.asarray([value]))
         if self._n is None:
             self._allocate(len(self._psi) if self._psi.ndim == 1 else 1)
-        obs = self._obs_np[0]
-        obs[Feature.GAP] = gap
-        obs[Feature.V_LEADER] = v_lead
-        obs[Feature.V_FOLLOWER] = v_ego
-        # float32 of the float64 difference, as the batched path computes it
-        obs[Feature.DV] = v_lead - v_ego
-        raw = self._command().item()
+        # one write in Feature order [gap, v_leader, v_follower, dv]; dv is the float32 of the float64
+        # difference, as the batched path computes it
+        self._obs_np[0] = (gap, v_lead, v_ego, v_lead - v_ego)
+        with torch.inference_mode():
+            raw = self._command().item()
         if self.filter is None:
             return min(max(raw, -ACCEL_LIMIT), ACCEL_LIMIT)
         return self.filter.one(gap, v_ego, v_lead, raw)
 
     def _command(self) -> torch.Tensor:
-        """The model's (N,) command for the observation in ``self._obs``, (re-)beginning the model when due."""
-        with torch.inference_mode():
-            self._record(self._obs_np)
-            if self._state is None or self._steps >= self.refresh_steps or self._psi_changed:
-                self._begin()
+        """The model's (N,) command for the observation in ``self._obs``, (re-)beginning the model when due.
+
+        Runs inside the caller's ``torch.inference_mode()`` (one context per step, nothing kept for backward).
+        """
+        self._record(self._obs_np)
+        if self._state is None or self._steps >= self.refresh_steps or self._psi_changed:
+            self._begin()
+        if self._stepping_fused:
+            # k counts the steps since the last begin: the fused step's horizon index, 0 ... refresh_steps - 1
+            command = self._state.forward(self._steps, self._obs)
+        else:
             command, self._state = self.model.step(self._state, self._obs)
         self._steps += 1
         return command
@@ -522,12 +560,17 @@ class Follower:
             self._ring = (self._ring + 1) % self.history_steps
 
     def _begin(self) -> None:
-        """(Re-)begin the model from the rolling history, oldest row first, with the current psi."""
+        """(Re-)begin the model from the rolling history, oldest row first, with the current psi: its fused step
+        for the next ``refresh_steps`` steps (if it offers one), else its generic state."""
         r = self._ring
         history = torch.cat([self._hist[:, r:], self._hist[:, :r]], dim=1) if r else self._hist.clone()
         if self.conditioned:
             self._psi_t = torch.from_numpy(np.broadcast_to(self._psi, (self._n,)).astype(np.float32))
-        self._state = self.model.begin(history, self._psi_t)
+        # horizon: the most steps the fused step will be asked for before the next begin (10**9 for refresh_s=inf;
+        # the LSTM models' fused steps do not depend on it)
+        fused = self.model.fused_begin(history, self._psi_t, self.refresh_steps) if self.fused else None
+        self._stepping_fused = fused is not None  # fused_begin may decline (None), as in rollout
+        self._state = fused if fused is not None else self.model.begin(history, self._psi_t)
         self._steps = 0
         self._psi_changed = False
 
