@@ -251,6 +251,7 @@ def _train_and_evaluate(
         events,
         bench,
         seeds=1,
+        budget_minutes=budget_minutes,
         progress=False,
         log=lambda line: None,
         first_seed=seed,
