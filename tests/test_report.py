@@ -30,9 +30,7 @@ from editfollower.experiments.report import (
     table_to_html,
     table_to_markdown,
 )
-
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMEDRIVER = Path("/usr/bin/chromedriver")
+from tests.browser import headless_chromium, network_urls
 
 ACCURACY_MD = """**Accuracy on the test split, mean ± sd over 2 grouped split seeds**
 
@@ -386,54 +384,19 @@ def test_bad_labels_and_tables_name_the_file(run_copy: Path, tmp_path: Path) -> 
 # A real browser
 
 
-def _network_urls(driver) -> list[str]:
-    """URLs of the requests the page made, from Chrome's performance log (drains the log)."""
-    urls = []
-    for entry in driver.get_log("performance"):
-        message = json.loads(entry["message"])["message"]
-        if message["method"] == "Network.requestWillBeSent":
-            urls.append(message["params"]["request"]["url"])
-    return urls
-
-
 def _local(url: str) -> bool:
     return url.startswith(("file:", "data:"))
 
 
 def test_report_in_headless_chromium(full_run: Path, tmp_path: Path) -> None:
-    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
-    from selenium.webdriver.chrome.service import Service
-    from selenium.webdriver.common.by import By
-
-    for binary in (CHROMIUM, CHROMEDRIVER):
-        if not binary.is_file():
-            pytest.skip(f"{binary} is not installed (Debian: apt-get install chromium chromium-driver)")
     result = build_report(full_run, tmp_path / "report.html")
     probe = tmp_path / "probe.html"  # a page that does fetch off the machine: proves the network check can fail
     probe.write_text('<!DOCTYPE html><img src="http://127.0.0.1:9/probe.png">')
+    driver = headless_chromium(tmp_path / "chromium-profile")  # skips when selenium or chromium is missing
+    from selenium.webdriver.common.by import By
 
-    options = webdriver.ChromeOptions()
-    options.binary_location = str(CHROMIUM)
-    for arg in (
-        "--headless=new",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-dev-shm-usage",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        f"--user-data-dir={tmp_path / 'chromium-profile'}",
-        "--window-size=1280,900",
-    ):
-        options.add_argument(arg)
-    options.set_capability("goog:loggingPrefs", {"performance": "ALL"})
     start = time.perf_counter()
-    # An explicit driver path: Selenium Manager (which would download a driver) is never run.
-    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
     try:
-        driver.get("about:blank")  # leave the browser's own start page (chrome://new-tab-page...)
-        _network_urls(driver)  # and drop what it loaded
         driver.get(result.html_path.as_uri())
         assert driver.title == f"editfollower report: {full_run.name}"
         images = driver.execute_script(
@@ -454,7 +417,7 @@ def test_report_in_headless_chromium(full_run: Path, tmp_path: Path) -> None:
 
         resources = driver.execute_script("return performance.getEntriesByType('resource').map(e => e.name)")
         assert [r for r in resources if not _local(r)] == []
-        urls = _network_urls(driver)
+        urls = network_urls(driver)
         assert result.html_path.as_uri() in urls  # the log does record this page's requests
         assert [u for u in urls if not _local(u)] == []
 
@@ -467,7 +430,7 @@ def test_report_in_headless_chromium(full_run: Path, tmp_path: Path) -> None:
 
         driver.get(probe.as_uri())
         driver.execute_script("return document.readyState")
-        assert "http://127.0.0.1:9/probe.png" in _network_urls(driver)
+        assert "http://127.0.0.1:9/probe.png" in network_urls(driver)
     finally:
         driver.quit()
     assert time.perf_counter() - start < 30

@@ -5,7 +5,6 @@ keeps serving."""
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import statistics
@@ -37,9 +36,8 @@ from editfollower.web.engine import (
     trace_summary,
 )
 from editfollower.windows import Normalization, make_windows
+from tests.browser import headless_chromium, network_urls
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMEDRIVER = Path("/usr/bin/chromedriver")
 # slider move to redrawn plot: the aim is 300 ms (measured and printed); the test only fails far beyond it, so a
 # loaded CI machine does not fail it while a page that re-simulates on every move (seconds) still does
 LATENCY_SANITY_MS = 1500.0
@@ -172,45 +170,9 @@ def test_summary_numbers_of_a_known_run() -> None:
 @pytest.fixture(scope="module")
 def driver(tmp_path_factory):
     pytest.importorskip("dash", reason="dash is not installed (the [web] extra: pip install 'editfollower[web]')")
-    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
-    from selenium.webdriver.chrome.service import Service
-
-    for binary in (CHROMIUM, CHROMEDRIVER):
-        if not binary.is_file():
-            pytest.skip(f"{binary} is not installed (Debian: apt-get install chromium chromium-driver)")
-    profile = tmp_path_factory.mktemp("chromium-profile")
-    options = webdriver.ChromeOptions()
-    options.binary_location = str(CHROMIUM)
-    for arg in (
-        "--headless=new",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-dev-shm-usage",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        f"--user-data-dir={profile}",
-        "--window-size=1400,1000",
-    ):
-        options.add_argument(arg)
-    options.set_capability("goog:loggingPrefs", {"performance": "ALL"})
-    # An explicit driver path: Selenium Manager (which would download a driver) is never run.
-    browser = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=options)
-    browser.get("about:blank")  # leave the browser's own start page
-    _network_urls(browser)  # and drop what it loaded
+    browser = headless_chromium(tmp_path_factory.mktemp("chromium-profile"), "1400,1000")
     yield browser
     browser.quit()
-
-
-def _network_urls(driver) -> list[str]:
-    """URLs of the requests the page made, from Chrome's performance log (drains the log)."""
-    urls = []
-    for entry in driver.get_log("performance"):
-        message = json.loads(entry["message"])["message"]
-        if message["method"] == "Network.requestWillBeSent":
-            urls.append(message["params"]["request"]["url"])
-    return urls
 
 
 def _wait(condition, timeout: float = 30.0, what: str = "the page"):
@@ -399,7 +361,7 @@ def test_page_in_headless_chromium(project: Path, driver, tmp_path: Path) -> Non
         resources = driver.execute_script("return performance.getEntriesByType('resource').map(e => e.name)")
         assert any("plotly.min.js" in r for r in resources)
         assert [r for r in resources if not r.startswith(local)] == []
-        urls = _network_urls(driver)
+        urls = network_urls(driver)
         assert server.url in urls  # the log does record the page's requests
         assert [u for u in urls if not u.startswith(local)] == []
     finally:
