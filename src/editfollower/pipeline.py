@@ -78,6 +78,22 @@ def _train_shard(
     return result.trained
 
 
+def _progress_until_done(jobs: list, runs_dir: Path, total: int, poll_s: float = 2.0) -> None:
+    """A bar over the evaluated runs (their ``evaluation.json``) while worker processes train; re-raises the
+    first worker error."""
+    from concurrent.futures import wait
+
+    from tqdm.auto import tqdm
+
+    with tqdm(total=total, desc="benchmark runs", unit="run", leave=False) as bar:
+        pending = set(jobs)
+        while pending:
+            _, pending = wait(pending, timeout=poll_s)
+            bar.update(len(list(runs_dir.glob("*/evaluation.json"))) - bar.n)
+    for job in jobs:
+        job.result()
+
+
 class _Manifest:
     """``manifest.json``: the command, versions, settings and stage times, rewritten after every stage."""
 
@@ -244,8 +260,7 @@ def _train_and_evaluate(
                 pool.submit(_train_shard, str(events_path), str(bench), budget_minutes, seed, (i, workers), *extra)
                 for i in range(workers)
             ]
-            for job in jobs:
-                job.result()
+            _progress_until_done(jobs, bench / "runs" / f"seed{seed}", total=16)
     # every run is done: this pass only collects them and writes the tables with the full header
     result = run_benchmark(
         events,
