@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import math
 import os
 import shutil
 import signal
@@ -20,6 +21,7 @@ import torch.distributed as dist
 from editfollower.checkpoint import dataset_fingerprint, load_checkpoint, read_payload
 from editfollower.errors import EditFollowerError
 from editfollower.losses import LossTerms, batch_loss, direction_hinge, masked_mse
+from editfollower.metrics import knob_shortfall
 from editfollower.models import MODELS, ModelConfig, build_model
 from editfollower.physics import IDMParams, idm_acceleration, rollout
 from editfollower.train import RUN_FILES, TrainConfig, resolve_device, shard, train
@@ -69,13 +71,42 @@ def reference(tmp_path_factory, events):
     return out, result
 
 
+def test_knob_shortfall_known_numbers():
+    aims_met = {"sweep_spearman": 0.95, "wrong_way_fraction": 0.0, "behaved_ratio": 2.0}
+    assert knob_shortfall(aims_met) == 0.0
+    missed = {"sweep_spearman": 0.7, "wrong_way_fraction": 0.25, "behaved_ratio": 1.2}
+    assert knob_shortfall(missed) == pytest.approx(0.2 + 0.2 + 0.2)
+    flat = {"sweep_spearman": math.nan, "wrong_way_fraction": math.nan, "behaved_ratio": 1.0}
+    assert knob_shortfall(flat) == pytest.approx(1.0 + 1.0 + 1.0 / 3.0)
+
+
+def test_loss_selection_keeps_the_lowest_validation_loss_and_baselines_never_sweep(events, tmp_path):
+    config = dataclasses.replace(tiny_config(), selection="loss")
+    result = train(tiny_model(edit=True, dropout=DROPOUT), events, tmp_path / "edit", config, progress=False)
+    rows = read_log(tmp_path / "edit" / "log.csv")
+    assert int(min(rows, key=lambda r: float(r["val_total"]))["epoch"]) == result.best_epoch
+    assert all(math.isnan(float(r["val_knob_shortfall"])) for r in rows)
+    baseline = train(tiny_model(edit=False, dropout=DROPOUT), events, tmp_path / "base", tiny_config(), progress=False)
+    rows = read_log(tmp_path / "base" / "log.csv")
+    assert int(min(rows, key=lambda r: float(r["val_total"]))["epoch"]) == baseline.best_epoch
+    assert all(math.isnan(float(r["val_sweep_spearman"])) for r in rows)
+
+
+def test_unknown_selection_is_refused(events, tmp_path):
+    config = dataclasses.replace(tiny_config(), selection="newest")
+    with pytest.raises(EditFollowerError, match="unknown selection 'newest'"):
+        train(tiny_model(edit=True), events, tmp_path / "run", config, progress=False)
+    assert not (tmp_path / "run").exists()
+
+
 def test_reference_run_writes_its_files(reference, events):
     out, result = reference
     assert result.epochs_run == 4 and result.stop_reason == "epochs"
     rows = read_log(out / "log.csv")
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
-    # the best epoch is the one with the lowest validation loss, and model.pt holds it
-    best = min(rows, key=lambda r: float(r["val_total"]))
+    # the kept epoch is the one whose validation sweep falls least short of the knob aims, then the one with the
+    # lowest validation loss, and model.pt holds it
+    best = min(rows, key=lambda r: (float(r["val_knob_shortfall"]), float(r["val_total"])))
     assert int(best["epoch"]) == result.best_epoch
     assert float(best["val_total"]) == pytest.approx(result.best_val, rel=1e-12)
     assert sum(int(r["best"]) for r in rows) >= 1

@@ -242,9 +242,11 @@ def _pick(driver, dropdown: str, text: str) -> None:
 
 
 def _text(driver, element_id: str) -> str:
+    """The element's text, or "" while it is not on the page yet."""
     from selenium.webdriver.common.by import By
 
-    return driver.find_element(By.ID, element_id).text
+    found = driver.find_elements(By.ID, element_id)  # empty until Dash has rendered the layout
+    return found[0].text if found else ""
 
 
 def test_page_in_headless_chromium(project: Path, driver, tmp_path: Path) -> None:

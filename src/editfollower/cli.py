@@ -325,7 +325,11 @@ def _train_config(args: argparse.Namespace, **fixed: Any):
         "split_seed",
         "budget_minutes",
     )
-    values = {k: getattr(args, k) for k in (*names, "device", "max_windows") if getattr(args, k, None) is not None}
+    values = {
+        k: getattr(args, k)
+        for k in (*names, "device", "max_windows", "selection")
+        if getattr(args, k, None) is not None
+    }
     if getattr(args, "request_range", None):
         values["request_range"] = _request_range(args.request_range)
     values.update(fixed)
@@ -450,6 +454,11 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
     g.add_argument("--extra-requests", type=int, help=f"extra psi requests per window [{d.extra_requests}]")
     g.add_argument("--knob-weight", type=float, help=f"weight of the knob term, 0 = paper's recipe [{d.knob_weight:g}]")
     g.add_argument("--rank-weight", type=float, help=f"weight of the knob-direction hinge [{d.rank_weight:g}]")
+    g.add_argument(
+        "--selection",
+        choices=("knob", "loss"),
+        help=f"kept checkpoint: knob aims on a validation sweep, then loss; or loss alone [{d.selection}]",
+    )
     if single:
         g.add_argument("--seed", type=int, help=f"weights/shuffling seed [{d.seed}]")
         g.add_argument("--split-seed", type=int, help=f"grouped split seed [{d.split_seed}]")

@@ -25,6 +25,9 @@ from editfollower.windows import WindowBatch
 FACTORS: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
 MIN_SPEED_FOR_TIME_GAP = 1.0  # [m/s] time gaps of nearly stopped followers are not meaningful
 TTC_CAP = 100.0  # [s] a TTC beyond this (or with an opening gap) counts as "no conflict"
+#: What a working knob reaches on a sweep (the aims of the benchmark): mean per-event Spearman at least, fraction
+#: of events moving the wrong way at most, behaved psi ratio 1.5x / 0.5x at least.
+KNOB_AIMS = {"sweep_spearman": 0.9, "wrong_way_fraction": 0.05, "behaved_ratio": 1.5}
 
 
 def masked_values(x: Tensor, mask: Tensor) -> np.ndarray:
@@ -200,4 +203,23 @@ def sweep(
         rms_jerk=stack(jerk),
         spearman=spearman_rows(np.asarray(factors), b),
         rollouts=tuple(rollouts),
+    )
+
+
+def knob_shortfall(summary: dict[str, float]) -> float:
+    """How far a sweep's :meth:`Sweep.summary` falls short of :data:`KNOB_AIMS` (0 when every aim is met).
+
+    The sum of three shortfalls on comparable scales: Spearman below its aim, wrong-way fraction above its aim,
+    and the behaved ratio below its aim as a fraction of the aim. A figure that is NaN (no event moved at all)
+    counts as missing its aim by 1.
+    """
+
+    def gap(value: float, worse: float) -> float:
+        return 1.0 if not np.isfinite(value) else max(0.0, worse)
+
+    spearman, wrong, ratio = (summary[k] for k in ("sweep_spearman", "wrong_way_fraction", "behaved_ratio"))
+    return (
+        gap(spearman, KNOB_AIMS["sweep_spearman"] - spearman)
+        + gap(wrong, wrong - KNOB_AIMS["wrong_way_fraction"])
+        + gap(ratio, 1.0 - ratio / KNOB_AIMS["behaved_ratio"])
     )

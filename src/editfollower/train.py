@@ -1,6 +1,6 @@
 """Training: Adam, gradient clipping, early stopping on validation, best checkpoint kept, resumable, distributed.
 
-A run directory holds ``model.pt`` (the best checkpoint so far, by validation loss), ``last.pt`` (the state at
+A run directory holds ``model.pt`` (the best checkpoint so far, see "Selection"), ``last.pt`` (the state at
 the end of the last finished epoch: weights, optimizer, early-stopping counters, the log and the time used) and
 ``log.csv`` (one row per epoch). Every file is written atomically and synced to disk, in the order model.pt,
 last.pt, log.csv, so a run killed at any moment, even by SIGKILL, loses at most the epoch in progress, and
@@ -12,6 +12,14 @@ run ends with exactly the weights, log and best checkpoint of one that was never
 CPU and thread count). Only the ``seconds`` column, a wall time, differs. A resume with another model or
 training config, or other events, is refused; only the stopping rules (``epochs``, ``patience``,
 ``budget_minutes``) may change, for example to extend a finished run.
+
+Selection (``selection="knob"``, the default): an ``Edit_`` model's epochs are ranked first by how far a
+controllability sweep of the validation events falls short of the knob aims (:func:`~editfollower.metrics.
+knob_shortfall`), then by validation loss; so among the epochs whose knob works on validation the one that
+follows the recording best is kept, and until one works, the one closest to working. The validation loss alone
+(``selection="loss"``, and always for baselines) is dominated by spacing on a handful of events and kept early,
+half-controllable epochs: in a 5-seed benchmark the last epoch beat the loss-best one on the knob in every speed
+and acceleration row. Early stopping counts epochs without improvement of the same ranking.
 
 The budget counts the wall time of finished epochs, summed over resumes, and is checked before each epoch starts
 (an epoch in progress always finishes, and the first always runs); like any time limit it makes the number of
@@ -47,6 +55,7 @@ from editfollower.data.split import split_events
 from editfollower.errors import DataError, EditFollowerError
 from editfollower.files import atomic_write
 from editfollower.losses import batch_loss
+from editfollower.metrics import knob_shortfall, sweep
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
 from editfollower.types import Event
 from editfollower.windows import HISTORY_S, HORIZON_S, HZ, Normalization, WindowBatch, make_windows
@@ -66,6 +75,10 @@ LOG_COLUMNS = (
     "val_courtesy",
     "val_courtesy_extra",
     "val_knob",
+    "val_sweep_spearman",
+    "val_wrong_way",
+    "val_behaved_ratio",
+    "val_knob_shortfall",
     "seconds",
     "best",
 )
@@ -74,6 +87,10 @@ TERMS = ("total", "speed", "spacing", "courtesy", "courtesy_extra", "safety", "k
 #: Training settings a resume may change: they decide when to stop, not the numbers of any epoch.
 RESUMABLE_KEYS = frozenset({"epochs", "patience", "budget_minutes"})
 RUN_FILES = ("model.pt", "last.pt", "log.csv")
+#: How the kept checkpoint is chosen (see the module docstring).
+SELECTIONS = ("knob", "loss")
+#: The validation sweep's figures in the per-epoch log (NaN where no sweep runs).
+KNOB_FIGURES = ("sweep_spearman", "wrong_way", "behaved_ratio", "knob_shortfall")
 
 
 @dataclass(frozen=True)
@@ -87,7 +104,9 @@ class TrainConfig:
         noisy, and the knob keeps improving after the recorded-request loss levels off). seed: weights, shuffling
         and requests.
         split_seed: the grouped split. alpha: courtesy weight. request_range: factors around the recorded psi for
-        extra requests. extra_requests: extra requests per window (0 = the paper's recipe alone). stride_s:
+        extra requests. extra_requests: extra requests per window (0 = the paper's recipe alone; 5: on
+        Edit_LSTM_IDM one gave a speed knob of ratio 1.2-1.4 that no epoch count, batch size, learning rate or
+        loss weight lifted, 3 and 5 lifted it; each costs one more rollout per window). stride_s:
         training window stride [s]. hz, history_s, horizon_s: window definition. courtesy_mode, smooth: psi
         options. budget_minutes: stop starting new epochs after this much training wall time (None: no limit;
         a time limit is not reproducible across machines). device: ``cpu`` or ``cuda`` (under torchrun each
@@ -95,7 +114,9 @@ class TrainConfig:
         knob_weight: weight of the knob term of :func:`~editfollower.losses.batch_loss` (behaved psi must move
         from the recorded request's rollout by what the request moved; 0 = the paper's recipe). rank_weight:
         weight of the direction hinge of the same function (an extra request must move behaved psi at least half
-        as far as it moved the request, in its direction; 0 = off).
+        as far as it moved the request, in its direction; 0 = off). selection: how the kept checkpoint is
+        chosen: ``knob`` (knob aims on a validation sweep first, then validation loss; baselines by loss) or
+        ``loss`` (validation loss alone); see the module docstring.
     """
 
     epochs: int = 30
@@ -107,7 +128,7 @@ class TrainConfig:
     split_seed: int = 0
     alpha: float = 10.0
     request_range: tuple[float, float] = (0.5, 1.5)
-    extra_requests: int = 1
+    extra_requests: int = 5
     stride_s: float = 1.0
     hz: float = HZ
     history_s: float = HISTORY_S
@@ -119,6 +140,7 @@ class TrainConfig:
     max_windows: int | None = None
     knob_weight: float = 10.0
     rank_weight: float = 10.0
+    selection: str = "knob"
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form."""
@@ -140,7 +162,8 @@ class TrainState:
     """What survives between epochs (and in ``last.pt``).
 
     Attributes:
-        epoch: finished epochs. best_val, best_epoch: best validation loss so far and its (1-based) epoch.
+        epoch: finished epochs. best_val, best_epoch: validation loss of the kept epoch and its (1-based) number.
+        best_shortfall: the kept epoch's knob shortfall (0 for baselines and ``selection="loss"``).
         stale_epochs: finished epochs since the last improvement. log: one dict per finished epoch (LOG_COLUMNS).
         seconds: training wall time of the finished epochs [s], summed over resumes (rank 0's clock).
         world_size: processes of the last session (a resume under another world size trains on, with other
@@ -150,6 +173,7 @@ class TrainState:
     epoch: int = 0
     best_val: float = math.inf
     best_epoch: int = -1
+    best_shortfall: float = math.inf
     stale_epochs: int = 0
     log: list[dict[str, float]] = field(default_factory=list)
     seconds: float = 0.0
@@ -161,7 +185,7 @@ class TrainResult:
     """Where a finished run put its files, and its best validation figures.
 
     Attributes:
-        out: run directory. checkpoint: ``out/model.pt``, the best epoch's checkpoint. best_epoch, best_val: its
+        out: run directory. checkpoint: ``out/model.pt``, the kept epoch's checkpoint. best_epoch, best_val: its
         1-based epoch and validation loss. epochs_run: finished epochs (over all resumes). seconds: training
         wall time of those epochs [s], summed over resumes. stop_reason: ``epochs``, ``patience`` or ``budget``.
         model: the model in memory after the last epoch (not the best one: load ``checkpoint`` for that).
@@ -396,6 +420,20 @@ def _remove_stale_temporaries(out: Path) -> None:
             tmp.unlink(missing_ok=True)
 
 
+def validation_knob(model: CarFollowingModel, windows: WindowBatch, config: TrainConfig) -> dict[str, float]:
+    """The controllability sweep of a conditioned model on the validation windows (every event, psi = the
+    recorded request times each factor): its Spearman, wrong-way fraction, behaved ratio and knob shortfall."""
+    metric = model.config.metric
+    summary = sweep(model, windows, windows.psi[metric], metric, mode=config.courtesy_mode, smooth=config.smooth)
+    figures = summary.summary()
+    return {
+        "sweep_spearman": figures["sweep_spearman"],
+        "wrong_way": figures["wrong_way_fraction"],
+        "behaved_ratio": figures["behaved_ratio"],
+        "knob_shortfall": knob_shortfall(figures),
+    }
+
+
 def _stop_reason(state: TrainState, config: TrainConfig) -> str | None:
     """Why no further epoch starts, or None; a function of state and config only, so equal on every rank."""
     if state.epoch >= config.epochs:
@@ -435,6 +473,8 @@ def train(
         loss that became NaN or infinite.
     """
     config = config or TrainConfig()
+    if config.selection not in SELECTIONS:
+        raise EditFollowerError(f"unknown selection {config.selection!r}; choose one of {', '.join(SELECTIONS)}")
     out = Path(out)
     device = resolve_device(config.device)
     rank, world, device = _distributed(device)
@@ -472,6 +512,7 @@ def train(
     train_windows, val_windows = train_windows.to(device), val_windows.to(device)
     val_share = val_windows.select(torch.arange(rank, len(val_windows), world, device=device))
     n_batches = math.ceil(len(train_windows) / config.batch_size)
+    check_knob = config.selection == "knob" and model_config.conditioned
     while (stop := _stop_reason(state, config)) is None:
         epoch = state.epoch
         epoch_start = time.perf_counter()
@@ -520,6 +561,9 @@ def train(
                 on_step(epoch, i)
         bar.close()
         val_sums, val_count = _loss_sums(core, val_share, config)
+        knob = dict.fromkeys(KNOB_FIGURES, math.nan)
+        if check_knob and rank == 0:  # on every validation event at once; rank 0's figures decide for all
+            knob = validation_knob(core, val_windows, config)
         seconds = time.perf_counter() - epoch_start
         # one reduction: training and validation sums over ranks, rank 0's clock; then rank 0's numbers everywhere
         agreed = _agree(
@@ -527,6 +571,7 @@ def train(
             + [steps]
             + [val_sums[k] for k in TERMS]
             + [val_count]
+            + [knob[k] if rank == 0 else 0.0 for k in KNOB_FIGURES]
             + [seconds if rank == 0 else 0.0],
             world,
             device,
@@ -534,17 +579,21 @@ def train(
         n = len(TERMS)
         train_mean = {k: agreed[j] / max(agreed[n], 1.0) for j, k in enumerate(TERMS)}
         val = {k: agreed[n + 1 + j] / max(agreed[2 * n + 1], 1.0) for j, k in enumerate(TERMS)}
+        knob = dict(zip(KNOB_FIGURES, agreed[2 * n + 2 : 2 * n + 2 + len(KNOB_FIGURES)], strict=True))
+        shortfall = knob["knob_shortfall"] if check_knob else 0.0
         seconds = agreed[-1]
         if not (math.isfinite(train_mean["total"]) and math.isfinite(val["total"])):
             raise EditFollowerError(
                 f"training diverged in epoch {epoch + 1} (training loss {train_mean['total']}, validation loss "
                 f"{val['total']}); {last_path} still holds epoch {state.epoch}. Lower --lr or the gradient clip"
             )
-        improved = val["total"] < state.best_val
+        # the kept epoch: fewest knob aims missed on validation, then the lowest validation loss
+        improved = (shortfall, val["total"]) < (state.best_shortfall, state.best_val)
         row = {
             "epoch": epoch + 1,
             **{f"train_{k}": train_mean[k] for k in TERMS},
             **{f"val_{k}": val[k] for k in ("total", "speed", "spacing", "courtesy", "courtesy_extra", "knob")},
+            **{f"val_{k}": knob[k] for k in KNOB_FIGURES},
             "seconds": seconds,
             "best": int(improved),
         }
@@ -553,6 +602,7 @@ def train(
         state.seconds += seconds
         if improved:
             state.best_val, state.best_epoch, state.stale_epochs = val["total"], epoch + 1, 0
+            state.best_shortfall = shortfall
         else:
             state.stale_epochs += 1
         if rank == 0:
@@ -569,7 +619,14 @@ def train(
                 tqdm.write(
                     f"{model_config.display_name} epoch {epoch + 1}: train {row['train_total']:.4g} "
                     f"val {val['total']:.4g} (speed {val['speed']:.3g}, spacing {val['spacing']:.3g}, "
-                    f"courtesy {val['courtesy']:.3g}){' *' if improved else ''}"
+                    f"courtesy {val['courtesy']:.3g})"
+                    + (
+                        f" knob: Spearman {knob['sweep_spearman']:.2f}, wrong {knob['wrong_way']:.0%}, "
+                        f"ratio {knob['behaved_ratio']:.2f}"
+                        if check_knob
+                        else ""
+                    )
+                    + (" *" if improved else "")
                 )
     if world > 1:
         dist.barrier()  # when train() returns on any rank, rank 0's files are complete
