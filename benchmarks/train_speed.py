@@ -2,9 +2,10 @@
 
 One timed iteration is what the trainer does per batch: ``losses.batch_loss`` (one batched closed-loop rollout of
 the 11 s horizon, 110 steps at 10 Hz), ``backward``, gradient-norm clipping and an Adam step. ``Edit_`` models run
-with ``extra_requests=1`` (the trainer's default: the rollout batch is twice the window batch) and, on a second
-line, with ``extra_requests=0``; baselines with 0. Windows are cut from the bundled FHWA events with a 1 s stride,
-models have the default ``ModelConfig`` sizes. After warm-up iterations the median of the timed ones is printed.
+with the trainer's default ``extra_requests`` (5: the rollout batch is six times the window batch; windows/s
+counts windows, not rollouts) and, on a second line, with ``extra_requests=0``; baselines with 0. Windows are
+cut from the bundled FHWA events with a 1 s stride, models have the default ``ModelConfig`` sizes. After warm-up
+iterations the median of the timed ones is printed.
 
 The aims (issue 3): 1500 windows/s for ``lstm`` and ``lstm_idm``, 500 for ``transformer``, one thread.
 
@@ -31,6 +32,7 @@ from editfollower.bundled import bundled
 from editfollower.data import load_events
 from editfollower.losses import batch_loss
 from editfollower.models import ModelConfig, build_model
+from editfollower.train import TrainConfig
 from editfollower.windows import Normalization, WindowBatch, make_windows
 
 MODELS = ("idm", "lstm", "lstm_idm", "transformer")
@@ -47,13 +49,13 @@ def load_windows() -> WindowBatch:
 
 
 def variants(names: list[str], sizes: dict[str, int]) -> list[tuple[str, ModelConfig, int]]:
-    """(label, config, extra_requests) rows: the baseline, then Edit_ with 1 and with 0 extra requests."""
+    """(label, config, extra_requests) rows: the baseline, then Edit_ with the default and with 0 extra requests."""
     rows = []
     for name in names:
         rows.append((name, ModelConfig(name=name, **sizes), 0))
         if name != "idm":  # the IDM has no psi input
             edit = ModelConfig(name=name, conditioned=True, metric=METRIC, **sizes)
-            rows.append((f"Edit_{name}", edit, 1))
+            rows.append((f"Edit_{name}", edit, TrainConfig().extra_requests))
             rows.append((f"Edit_{name}", edit, 0))
     return rows
 
@@ -138,7 +140,8 @@ def main() -> None:
         name = args.profile.removeprefix("Edit_")
         conditioned = args.profile.startswith("Edit_")
         config = ModelConfig(name=name, conditioned=conditioned, metric=METRIC if conditioned else None, **sizes)
-        profile(make_step(config, normalization, batch, int(conditioned), args.device), args.tool, args.rows)
+        extra = TrainConfig().extra_requests if conditioned else 0
+        profile(make_step(config, normalization, batch, extra, args.device), args.tool, args.rows)
         return
 
     print(f"{'model':<18} {'extra':>5} {'rollout B':>9} {'ms/batch':>9} {'windows/s':>10}")

@@ -300,8 +300,10 @@ def test_cli_train_and_evaluate(events, tmp_path, capsys):
     argv += ["--epochs", "1", "--batch-size", "16", "--max-windows", "32", "--hidden", "8"]
     argv += ["--request-range", "0.6,1.4"]
     assert main(argv) == 0
+    assert "Edit_LSTM: kept epoch 1 of 1, knob aims " in capsys.readouterr().out
     ckpt = load_checkpoint(run_dir / "model.pt")
     assert ckpt.config.metric == "speed" and ckpt.config.hidden == 8
+    assert ckpt.train_config["selection"] == "knob" and ckpt.train_config["extra_requests"] == 5
     assert ckpt.train_config["request_range"] == [0.6, 1.4] and ckpt.train_config["epochs"] == 1
     capsys.readouterr()
     assert main(["evaluate", str(run_dir / "model.pt"), str(store), "--json", str(tmp_path / "e.json")]) == 0

@@ -109,6 +109,7 @@ def test_reference_run_writes_its_files(reference, events):
     best = min(rows, key=lambda r: (float(r["val_knob_shortfall"]), float(r["val_total"])))
     assert int(best["epoch"]) == result.best_epoch
     assert float(best["val_total"]) == pytest.approx(result.best_val, rel=1e-12)
+    assert result.best_shortfall == pytest.approx(float(best["val_knob_shortfall"]), rel=1e-12)
     assert sum(int(r["best"]) for r in rows) >= 1
     checkpoint = load_checkpoint(result.checkpoint)
     assert checkpoint.config == tiny_model(edit=True, dropout=DROPOUT)

@@ -362,8 +362,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     config = _train_config(args)
     events = _read_store(args.events)
     result = train(model_config, events, args.out, config, resume=args.resume, progress=not args.quiet)
+    knob = ""
+    if conditioned and config.selection == "knob":
+        knob = (
+            "knob aims met on validation, "
+            if result.best_shortfall == 0
+            else f"knob aims missed on validation (shortfall {result.best_shortfall:.2f}), "
+        )
     print(
-        f"{model_config.display_name}: best epoch {result.best_epoch} of {result.epochs_run}, validation loss "
+        f"{model_config.display_name}: kept epoch {result.best_epoch} of {result.epochs_run}, {knob}validation loss "
         f"{result.best_val:.4g}, {result.seconds:.1f} s -> {result.checkpoint}"
     )
     return 0

@@ -186,7 +186,8 @@ class TrainResult:
 
     Attributes:
         out: run directory. checkpoint: ``out/model.pt``, the kept epoch's checkpoint. best_epoch, best_val: its
-        1-based epoch and validation loss. epochs_run: finished epochs (over all resumes). seconds: training
+        1-based epoch and validation loss. best_shortfall: its knob shortfall on the validation sweep (0: aims met;
+        0 for baselines and ``selection="loss"``). epochs_run: finished epochs (over all resumes). seconds: training
         wall time of those epochs [s], summed over resumes. stop_reason: ``epochs``, ``patience`` or ``budget``.
         model: the model in memory after the last epoch (not the best one: load ``checkpoint`` for that).
     """
@@ -198,6 +199,7 @@ class TrainResult:
     epochs_run: int
     seconds: float
     stop_reason: str = ""
+    best_shortfall: float = 0.0
     model: CarFollowingModel | None = field(default=None, repr=False, compare=False)
 
 
@@ -636,6 +638,7 @@ def train(
         best_epoch=state.best_epoch,
         best_val=state.best_val,
         epochs_run=state.epoch,
+        best_shortfall=state.best_shortfall if check_knob else 0.0,
         seconds=state.seconds,
         stop_reason=stop,
         model=core,
