@@ -104,9 +104,9 @@ def test_reference_run_writes_its_files(reference, events):
     assert result.epochs_run == 4 and result.stop_reason == "epochs"
     rows = read_log(out / "log.csv")
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
-    # the kept epoch is the one whose validation sweep falls least short of the knob aims, then the one with the
-    # lowest validation loss, and model.pt holds it
-    best = min(rows, key=lambda r: (float(r["val_knob_shortfall"]), float(r["val_total"])))
+    # the kept epoch has the lowest validation loss times (1 + the knob's shortfall on the validation sweep), and
+    # model.pt holds it
+    best = min(rows, key=lambda r: float(r["val_total"]) * (1 + float(r["val_knob_shortfall"])))
     assert int(best["epoch"]) == result.best_epoch
     assert float(best["val_total"]) == pytest.approx(result.best_val, rel=1e-12)
     assert result.best_shortfall == pytest.approx(float(best["val_knob_shortfall"]), rel=1e-12)

@@ -13,13 +13,14 @@ CPU and thread count). Only the ``seconds`` column, a wall time, differs. A resu
 training config, or other events, is refused; only the stopping rules (``epochs``, ``patience``,
 ``budget_minutes``) may change, for example to extend a finished run.
 
-Selection (``selection="knob"``, the default): an ``Edit_`` model's epochs are ranked first by how far a
-controllability sweep of the validation events falls short of the knob aims (:func:`~editfollower.metrics.
-knob_shortfall`), then by validation loss; so among the epochs whose knob works on validation the one that
-follows the recording best is kept, and until one works, the one closest to working. The validation loss alone
-(``selection="loss"``, and always for baselines) is dominated by spacing on a handful of events and kept early,
-half-controllable epochs: in a 5-seed benchmark the last epoch beat the loss-best one on the knob in every speed
-and acceleration row. Early stopping counts epochs without improvement of the same ranking.
+Selection (``selection="knob"``, the default): an ``Edit_`` model keeps the epoch with the lowest validation loss
+times ``1 + shortfall``, where the shortfall (:func:`~editfollower.metrics.knob_shortfall`) says how far a
+controllability sweep of the validation windows (every 1 s stride, not only each event's first window: a 9-event
+sweep flips with one event) misses the knob aims. The validation loss alone (``selection="loss"``, and always for
+baselines) is dominated by spacing and kept early, half-controllable epochs: in a 5-seed benchmark the last epoch
+beat the loss-best one on the knob in every speed and acceleration row. Ranking by the shortfall first was tried
+and dropped: a lucky epoch 2 met the aims on the 9 first windows and was kept over 15 better-trained epochs.
+Early stopping counts epochs without improvement of the same score.
 
 The budget counts the wall time of finished epochs, summed over resumes, and is checked before each epoch starts
 (an epoch in progress always finishes, and the first always runs); like any time limit it makes the number of
@@ -115,8 +116,8 @@ class TrainConfig:
         from the recorded request's rollout by what the request moved; 0 = the paper's recipe). rank_weight:
         weight of the direction hinge of the same function (an extra request must move behaved psi at least half
         as far as it moved the request, in its direction; 0 = off). selection: how the kept checkpoint is
-        chosen: ``knob`` (knob aims on a validation sweep first, then validation loss; baselines by loss) or
-        ``loss`` (validation loss alone); see the module docstring.
+        chosen: ``knob`` (validation loss inflated by the knob's shortfall on a validation sweep; baselines by
+        loss) or ``loss`` (validation loss alone); see the module docstring.
     """
 
     epochs: int = 30
@@ -163,7 +164,8 @@ class TrainState:
 
     Attributes:
         epoch: finished epochs. best_val, best_epoch: validation loss of the kept epoch and its (1-based) number.
-        best_shortfall: the kept epoch's knob shortfall (0 for baselines and ``selection="loss"``).
+        best_shortfall: the kept epoch's knob shortfall (0 for baselines and ``selection="loss"``);
+        :func:`selection_score` of the two is what the kept epoch minimises.
         stale_epochs: finished epochs since the last improvement. log: one dict per finished epoch (LOG_COLUMNS).
         seconds: training wall time of the finished epochs [s], summed over resumes (rank 0's clock).
         world_size: processes of the last session (a resume under another world size trains on, with other
@@ -173,7 +175,7 @@ class TrainState:
     epoch: int = 0
     best_val: float = math.inf
     best_epoch: int = -1
-    best_shortfall: float = math.inf
+    best_shortfall: float = 0.0
     stale_epochs: int = 0
     log: list[dict[str, float]] = field(default_factory=list)
     seconds: float = 0.0
@@ -275,8 +277,9 @@ def _agree(values: list[float], world: int, device: torch.device) -> list[float]
     return tensor.tolist()
 
 
-def prepare_windows(events: Sequence[Event], config: TrainConfig) -> tuple[WindowBatch, WindowBatch]:
-    """(training windows with the stride, validation windows: each event's first window)."""
+def prepare_windows(events: Sequence[Event], config: TrainConfig) -> tuple[WindowBatch, WindowBatch, WindowBatch]:
+    """(training windows with the stride, validation windows: each event's first window, validation windows with
+    the stride: what the knob sweep of :func:`validation_knob` runs on)."""
     parts = split_events(events, config.split_seed)
     if not parts["train"] or not parts["val"]:
         raise DataError(
@@ -295,7 +298,8 @@ def prepare_windows(events: Sequence[Event], config: TrainConfig) -> tuple[Windo
         keep = torch.randperm(len(train), generator=torch.Generator().manual_seed(config.seed))[: config.max_windows]
         train = train.select(keep.sort().values)
     val = make_windows(parts["val"], stride_s=None, **options)
-    return train, val
+    val_strided = make_windows(parts["val"], stride_s=config.stride_s, **options)
+    return train, val, val_strided
 
 
 def _generator(*seeds: int) -> torch.Generator:
@@ -423,8 +427,8 @@ def _remove_stale_temporaries(out: Path) -> None:
 
 
 def validation_knob(model: CarFollowingModel, windows: WindowBatch, config: TrainConfig) -> dict[str, float]:
-    """The controllability sweep of a conditioned model on the validation windows (every event, psi = the
-    recorded request times each factor): its Spearman, wrong-way fraction, behaved ratio and knob shortfall."""
+    """The controllability sweep of a conditioned model on ``windows`` (psi = each window's recorded request times
+    each factor): its Spearman, wrong-way fraction, behaved ratio and knob shortfall."""
     metric = model.config.metric
     summary = sweep(model, windows, windows.psi[metric], metric, mode=config.courtesy_mode, smooth=config.smooth)
     figures = summary.summary()
@@ -434,6 +438,12 @@ def validation_knob(model: CarFollowingModel, windows: WindowBatch, config: Trai
         "behaved_ratio": figures["behaved_ratio"],
         "knob_shortfall": knob_shortfall(figures),
     }
+
+
+def selection_score(val_loss: float, shortfall: float) -> float:
+    """What the kept epoch minimises: the validation loss times ``1 + shortfall`` (a knob missing its aims by 0.3
+    costs as much as 30 % more loss; 0 for baselines and ``selection="loss"``, which leaves the loss alone)."""
+    return val_loss * (1.0 + shortfall)
 
 
 def _stop_reason(state: TrainState, config: TrainConfig) -> str | None:
@@ -481,7 +491,7 @@ def train(
     device = resolve_device(config.device)
     rank, world, device = _distributed(device)
     torch.manual_seed(config.seed)
-    train_windows, val_windows = prepare_windows(events, config)
+    train_windows, val_windows, sweep_windows = prepare_windows(events, config)
     fingerprint = dataset_fingerprint(events)
     normalization = Normalization.fit(train_windows)
     model = build_model(model_config, normalization).to(device)
@@ -511,7 +521,7 @@ def train(
         model = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None
         )
-    train_windows, val_windows = train_windows.to(device), val_windows.to(device)
+    train_windows, val_windows, sweep_windows = (w.to(device) for w in (train_windows, val_windows, sweep_windows))
     val_share = val_windows.select(torch.arange(rank, len(val_windows), world, device=device))
     n_batches = math.ceil(len(train_windows) / config.batch_size)
     check_knob = config.selection == "knob" and model_config.conditioned
@@ -565,7 +575,7 @@ def train(
         val_sums, val_count = _loss_sums(core, val_share, config)
         knob = dict.fromkeys(KNOB_FIGURES, math.nan)
         if check_knob and rank == 0:  # on every validation event at once; rank 0's figures decide for all
-            knob = validation_knob(core, val_windows, config)
+            knob = validation_knob(core, sweep_windows, config)
         seconds = time.perf_counter() - epoch_start
         # one reduction: training and validation sums over ranks, rank 0's clock; then rank 0's numbers everywhere
         agreed = _agree(
@@ -589,8 +599,8 @@ def train(
                 f"training diverged in epoch {epoch + 1} (training loss {train_mean['total']}, validation loss "
                 f"{val['total']}); {last_path} still holds epoch {state.epoch}. Lower --lr or the gradient clip"
             )
-        # the kept epoch: fewest knob aims missed on validation, then the lowest validation loss
-        improved = (shortfall, val["total"]) < (state.best_shortfall, state.best_val)
+        # the kept epoch: the lowest validation loss, inflated by the knob's shortfall from its aims
+        improved = selection_score(val["total"], shortfall) < selection_score(state.best_val, state.best_shortfall)
         row = {
             "epoch": epoch + 1,
             **{f"train_{k}": train_mean[k] for k in TERMS},
