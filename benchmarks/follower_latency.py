@@ -9,19 +9,20 @@
   baseline: one platoon of 1024) behind a sine leader, physics and filter included, in vehicle-steps per second;
   with the default re-begin every training horizon and, for the recurrent models, with ``refresh_s=inf``
   (re-begun only when psi changes: see the Follower docstring for what that changes); the best of
-  ``--repeats`` runs.
+  ``--repeats`` runs; on ``--threads`` torch threads (1 by default; the latency is always timed on one).
 - ``--generic`` adds the same figures with ``Follower(fused=False)`` (the model's generic ``step``), measured in
   the same process, for a before/after on the same (possibly busy) machine.
 
 Without ``--checkpoint`` the models are untrained, at the default sizes (hidden 64; timing does not depend on
 the weights). Usage::
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/follower_latency.py [--checkpoint model.pt ...] [--generic]
+    .venv/bin/python benchmarks/follower_latency.py [--checkpoint model.pt ...] [--generic] [--threads N]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -133,11 +134,13 @@ def measure(model: CarFollowingModel, args: argparse.Namespace, fused: bool) -> 
     latency = step_latency(follower, args.steps)
     generic = model_step_latency(follower, args.steps, fused=False)
     fused_step = model_step_latency(follower, args.steps, fused=True) if fused else None
+    torch.set_num_threads(args.threads)
     rate = throughput(Follower(model, fused=fused), args.batch, args.sim_steps, args.repeats)
     rate_inf = "-"
     if model.config.name in RECURRENT:
         endless = Follower(model, fused=fused, refresh_steps=10**9)  # Follower.load(refresh_s=math.inf)
         rate_inf = f"{throughput(endless, args.batch, args.sim_steps, args.repeats):.3g}"
+    torch.set_num_threads(1)
     name = model.config.display_name + ("" if fused else " (generic)")
     return [name, _ms(latency), _ms(latency, 99), _ms(generic), _ms(fused_step), f"{rate:.3g}", rate_inf]
 
@@ -150,10 +153,14 @@ def main() -> None:
     parser.add_argument("--sim-steps", type=int, default=330, help="steps of the throughput run (330: 3 re-begins)")
     parser.add_argument("--repeats", type=int, default=3, help="throughput runs, the best reported (3)")
     parser.add_argument("--generic", action="store_true", help="also time Follower(fused=False)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of the throughput runs (1)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     models = [load_checkpoint(path).model for path in args.checkpoint] if args.checkpoint else untrained_models()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread, CPU; latency in ms at batch 1")
+    print(
+        f"torch {torch.__version__}, CPU; latency in ms at batch 1 on 1 thread, throughput on {args.threads} "
+        f"thread(s) of {os.cpu_count()} CPUs"
+    )
     header = ["model", "step p50", "step p99", "model.step p50", "fused p50"]
     header += [f"batch {args.batch} [veh-steps/s]", f"batch {args.batch}, refresh inf"]
     widths = [28, 9, 9, 15, 10, 26, 22]
