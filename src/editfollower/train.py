@@ -574,7 +574,7 @@ def train(
         bar.close()
         val_sums, val_count = _loss_sums(core, val_share, config)
         knob = dict.fromkeys(KNOB_FIGURES, math.nan)
-        if check_knob and rank == 0:  # on every validation event at once; rank 0's figures decide for all
+        if check_knob and rank == 0:  # every strided validation window at once; rank 0's figures decide for all
             knob = validation_knob(core, sweep_windows, config)
         seconds = time.perf_counter() - epoch_start
         # one reduction: training and validation sums over ranks, rank 0's clock; then rank 0's numbers everywhere
