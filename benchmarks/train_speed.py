@@ -36,6 +36,7 @@ from editfollower.train import TrainConfig
 from editfollower.windows import Normalization, WindowBatch, make_windows
 
 MODELS = ("idm", "lstm", "lstm_idm", "transformer")
+EXTRA_REQUESTS = TrainConfig().extra_requests  # what the trainer uses for Edit_ models
 METRIC = "speed"  # psi metric of the Edit_ models (the cost does not depend on which)
 ALPHA = 1.0
 GRAD_CLIP = 1.0
@@ -55,7 +56,7 @@ def variants(names: list[str], sizes: dict[str, int]) -> list[tuple[str, ModelCo
         rows.append((name, ModelConfig(name=name, **sizes), 0))
         if name != "idm":  # the IDM has no psi input
             edit = ModelConfig(name=name, conditioned=True, metric=METRIC, **sizes)
-            rows.append((f"Edit_{name}", edit, TrainConfig().extra_requests))
+            rows.append((f"Edit_{name}", edit, EXTRA_REQUESTS))
             rows.append((f"Edit_{name}", edit, 0))
     return rows
 
@@ -140,7 +141,7 @@ def main() -> None:
         name = args.profile.removeprefix("Edit_")
         conditioned = args.profile.startswith("Edit_")
         config = ModelConfig(name=name, conditioned=conditioned, metric=METRIC if conditioned else None, **sizes)
-        extra = TrainConfig().extra_requests if conditioned else 0
+        extra = EXTRA_REQUESTS if conditioned else 0
         profile(make_step(config, normalization, batch, extra, args.device), args.tool, args.rows)
         return
 

@@ -445,7 +445,7 @@ def _shard(text: str) -> tuple[int, int]:
 
 
 def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
-    from editfollower.train import TrainConfig
+    from editfollower.train import SELECTIONS, TrainConfig
 
     d = TrainConfig()
     g = p.add_argument_group("training (TrainConfig; defaults in brackets)")
@@ -463,8 +463,8 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
     g.add_argument("--rank-weight", type=float, help=f"weight of the knob-direction hinge [{d.rank_weight:g}]")
     g.add_argument(
         "--selection",
-        choices=("knob", "loss"),
-        help=f"kept checkpoint: knob aims on a validation sweep, then loss; or loss alone [{d.selection}]",
+        choices=SELECTIONS,
+        help=f"kept epoch: validation loss x (1 + knob shortfall on a validation sweep), or loss alone [{d.selection}]",
     )
     if single:
         g.add_argument("--seed", type=int, help=f"weights/shuffling seed [{d.seed}]")

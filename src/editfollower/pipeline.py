@@ -243,11 +243,12 @@ def _train_and_evaluate(
     model_options: dict[str, Any] | None = None,
 ) -> dict[str, Path]:
     """Stage 4: the benchmark of one seed, its runs split over ``workers`` processes, then its tables."""
-    from editfollower.experiments.benchmark import run_benchmark
+    from editfollower.experiments.benchmark import METRICS, MODEL_NAMES, plan_runs, run_benchmark
 
     bench = out / "benchmark"
+    n_runs = len(plan_runs(MODEL_NAMES, METRICS, seeds=1))
     print(
-        f"[4/{stages}] train and evaluate IDM, LSTM, LSTM_IDM, Transformer and their Edit_ models (16 runs), "
+        f"[4/{stages}] train and evaluate IDM, LSTM, LSTM_IDM, Transformer and their Edit_ models ({n_runs} runs), "
         f"{budget_minutes:g} min budget, {workers} worker process{'es' if workers > 1 else ''}"
     )
     extra = (train_config, model_options)
@@ -260,7 +261,7 @@ def _train_and_evaluate(
                 pool.submit(_train_shard, str(events_path), str(bench), budget_minutes, seed, (i, workers), *extra)
                 for i in range(workers)
             ]
-            _progress_until_done(jobs, bench / "runs" / f"seed{seed}", total=16)
+            _progress_until_done(jobs, bench / "runs" / f"seed{seed}", total=n_runs)
     # every run is done: this pass only collects them and writes the tables with the full header
     result = run_benchmark(
         events,
