@@ -164,7 +164,10 @@ def test_fast_path_is_deterministic_and_no_grad_gives_the_same(name, windows, mo
         assert torch.equal(grad, second[1][key]), key
     with torch.no_grad():  # evaluation keeps nothing for a backward; same numbers
         out = rollout(model, windows.history, windows.leader_speed, windows.dt, windows.psi["speed"])
-    assert torch.equal(out.speed, first[0].speed)
+    if name == "lstm":  # the forward-only inference step: the same arithmetic regrouped, equal to float rounding
+        torch.testing.assert_close(out.speed, first[0].speed, rtol=0, atol=1e-5)
+    else:
+        assert torch.equal(out.speed, first[0].speed)
 
 
 def test_lstm_gradient_with_respect_to_data_takes_the_stepped_path(windows):
@@ -312,6 +315,34 @@ def test_fused_lstm_idm_step_observation_gradient(case, windows):
     torch.testing.assert_close(d_observation, x.grad, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("name", ["lstm", "lstm_idm", "lstm_idm-event"])
+@pytest.mark.parametrize("conditioned", [False, True])
+def test_inference_path_equals_reference_float64_where_the_guards_act(name, conditioned, windows, monkeypatch):
+    """Without gradients the encoder and ``fused_begin``'s decoder are forward-only inference cells (transposed
+    layout, biases in the products): the reference's numbers to float64 rounding, through a stop, the gap floor
+    and the clamps."""
+    guard = _guard_windows(windows)
+    if name == "lstm":
+        model = _model("lstm", conditioned, guard, torch.float64, hidden=8)
+    else:
+        model = _lstm_idm(guard, conditioned, per_step=name == "lstm_idm", low_v0=True, dtype=torch.float64)
+    reference = _run(model, guard, "reference", torch.float64, monkeypatch)[0]
+    history, leader = guard.history.double(), guard.leader_speed.double()
+    psi = guard.psi["speed"].double() if conditioned else None
+    with torch.no_grad():
+        step = model.fused_begin(history, psi, leader.shape[1])
+        out = rollout(model, history, leader, guard.dt, psi)
+    assert not step.need_grad
+    if name != "lstm_idm-event":  # the per-event horizon is the IDM alone, already forward-only here
+        assert type(step).__name__.startswith("_Inference")
+        with pytest.raises(RuntimeError, match="no backward"):
+            step.backward(0, torch.zeros(len(history), dtype=torch.float64))
+    if name.startswith("lstm_idm"):
+        assert (reference.gap < MIN_GAP).any() and (reference.speed == 0).any()
+    for field in ("speed", "gap", "acceleration", "command"):
+        torch.testing.assert_close(getattr(out, field), getattr(reference, field), rtol=1e-10, atol=1e-10)
+
+
 @pytest.mark.parametrize("per_step", [True, False])
 def test_fused_lstm_idm_float32_default_size_and_no_grad(per_step, windows, monkeypatch):
     guard = _guard_windows(windows)
@@ -321,8 +352,9 @@ def test_fused_lstm_idm_float32_default_size_and_no_grad(per_step, windows, monk
     _compare(fast, reference, rtol=1e-5, atol=1e-4)
     with torch.no_grad():  # evaluation keeps nothing for a backward; same numbers
         out = rollout(model, guard.history, guard.leader_speed, guard.dt, guard.psi["speed"])
+    # the forward-only inference cells (encoder, and the per-step decoder): the same arithmetic regrouped
     for field in ("speed", "gap", "acceleration", "command"):
-        assert torch.equal(getattr(out, field), getattr(fast[0], field))
+        torch.testing.assert_close(getattr(out, field), getattr(reference[0], field), rtol=1e-5, atol=1e-4)
 
 
 @pytest.mark.parametrize("name", ["lstm", "lstm_idm"])

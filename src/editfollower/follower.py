@@ -28,11 +28,11 @@ Choices where the task left room (each also documented where it is implemented):
   0.04 s for 5 of 8 Edit_ models, 0.07 s for one and 0.2 s for two. It also saves the encoder pass of every
   re-begin (about a fifth of a batched simulation's time for the LSTM models).
 - **Inference path**: a model that offers one (``fused_begin``, the :class:`~editfollower.physics.FusedStep` of
-  training's fused rollout: psi folded into biases, stacked weights) is driven through it under
-  ``torch.inference_mode`` (nothing kept for a backward), the step index counting the steps since the last
-  begin; the same commands as its generic ``step`` to float rounding (tested within 1e-5), with fewer tensor
-  ops (at batch 1 about 2.3 times faster for Edit_LSTM_IDM, 1.7 for Edit_LSTM). ``fused=False`` drives the
-  generic ``begin`` / ``step``.
+  the fused rollout; without gradients the LSTM models give a forward-only step,
+  :class:`~editfollower.models.lstm.InferenceCell`) is driven through it under ``torch.inference_mode``
+  (nothing kept for a backward), the step index counting the steps since the last begin; the same commands as
+  its generic ``step`` to float rounding (tested within 1e-5), with fewer tensor ops (``benchmarks/
+  follower_latency.py`` times both). ``fused=False`` drives the generic ``begin`` / ``step``.
 - **Baselines** have no knob: ``set_discourtesy`` on one raises :class:`~editfollower.errors.EditFollowerError`.
 
 Safety filter (:class:`SafetyFilter`, on by default, :class:`SafetyConfig` for its numbers), applied to the

@@ -10,6 +10,10 @@ tests/test_physics_speed_equivalence.py); what remains is bound by memory traffi
 - :meth:`LSTMFollower.fused_begin`: the decoder cell and head as a :class:`~editfollower.physics.FusedStep`, so
   :func:`~editfollower.physics.rollout` runs the whole horizon as one autograd node.
 
+Without gradients (evaluation, controllers) both the encoder and ``fused_begin``'s decoder run
+:class:`InferenceCell`, a forward-only cell in a transposed layout with the biases inside the products (at batch
+1024 a third faster per step than the training path's forward).
+
 Per-step tensors are separate heap-sized blocks: one (F, B, .) buffer of a few tens of MB is fresh mmap'ed
 memory on every call and page-faults while it is filled (measured: slower than plain autograd).
 
@@ -117,6 +121,13 @@ def lstm_final_state(lstm: nn.LSTM, x: Tensor) -> tuple[Tensor, Tensor]:
     """
     simple = lstm.num_layers == 1 and not lstm.bidirectional and lstm.proj_size == 0 and lstm.bias
     if FUSED_ENCODER and simple and lstm.batch_first and x.dim() == 3:
+        weights = (lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+        if not torch.is_grad_enabled():  # inference: nothing kept for a backward
+            zeros = x.new_zeros(x.shape[0], lstm.hidden_size)
+            cell = InferenceCell(weights, zeros, zeros)
+            for x_t in x.unbind(1):
+                cell.step_inputs(x_t)
+            return cell.state()
         return _LSTMSequence.apply(x, lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
     _, (h, c) = lstm(x)  # (layers, B, D)
     return h[-1], c[-1]
@@ -211,6 +222,109 @@ class _FusedDecoder:
         return (self.lam_h, self.lam_c, d_w_in[:g], d_w_hh, d_b, d_b.clone(), d_w1, d_bias[g:], d_w2, d_b2)
 
 
+class InferenceCell:
+    """An LSTM cell for inference only (no autograd, no backward), in a transposed layout.
+
+    Controllers and evaluation step many vehicles at once; at batch 1024 the cell's elementwise passes and a
+    per-vehicle bias copy cost as much as its matrix products. Here the state lives in one (K, B) buffer ``S``
+    whose rows are ``[h (D), x (n inputs: the standardized state, then psi for Edit_), 1]``: each product with
+    ``S`` takes its bias from the ones row, the gate blocks are contiguous rows, and the new h is written straight
+    into ``S`` (where the next step's gates and a model's head read it). The numbers are those of
+    ``nn.LSTMCell`` to float rounding.
+
+    Attributes:
+        S: (K, B) stacked state. d: hidden size D. n: inputs n.
+    """
+
+    def __init__(
+        self, weights: tuple[Tensor, Tensor, Tensor, Tensor], h0: Tensor, c0: Tensor, z: Tensor | None = None
+    ) -> None:
+        """``weights``: (w_ih (4D, n), w_hh (4D, D), b_ih, b_hh (4D,)) of an ``nn.LSTMCell`` or an ``nn.LSTM``
+        layer; h0, c0: (B, D) start state; z: (B,) standardized psi, fixed for :meth:`step` (None: baseline, or
+        inputs given whole to :meth:`step_inputs`)."""
+        w_ih, w_hh, b_ih, b_hh = weights
+        d, b = h0.shape[1], h0.shape[0]
+        self.d, self.n = d, w_ih.shape[1]
+        with torch.no_grad():
+            self.S = h0.new_empty(d + self.n + 1, b)
+            self.S[:d] = h0.t()
+            if z is not None:
+                self.S[d + N_STATE_FEATURES] = z
+            self.S[-1] = 1.0
+            self.w_gates = self.stack(w_hh, w_ih, b_ih + b_hh)
+            self.c = c0.t().contiguous()  # (D, B)
+            self.gates = h0.new_empty(4 * d, b)
+            self.tanh_c = h0.new_empty(d, b)
+
+    def stack(self, w_h: Tensor, w_x: Tensor | None, bias: Tensor) -> Tensor:
+        """(M, K) weights in ``S``'s row order, from an (M, D) h-part, an (M, n) input part (None: zero) and an
+        (M,) bias: ``stack(...) @ S`` is then the layer's (M, B) pre-activation."""
+        w_x = w_h.new_zeros(w_h.shape[0], self.n) if w_x is None else w_x
+        return torch.cat([w_h.detach(), w_x.detach(), bias.detach().unsqueeze(1)], dim=1).contiguous()
+
+    def step(self, observation: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+        """Advance on a (B, 4) raw observation, standardized with the (4,) ``mean`` and ``std`` (psi stays as
+        given at construction); returns ``S`` with the new h."""
+        d = self.d
+        x = self.S[d : d + N_STATE_FEATURES]
+        torch.sub(observation.t(), mean.unsqueeze(1), out=x).div_(std.unsqueeze(1))
+        return self._advance()
+
+    def step_inputs(self, x: Tensor) -> Tensor:
+        """Advance on (B, n) model inputs, as ``nn.LSTMCell`` takes them; returns ``S`` with the new h."""
+        self.S[self.d : self.d + self.n] = x.t()
+        return self._advance()
+
+    def _advance(self) -> Tensor:
+        d, s = self.d, self.S
+        gates = torch.mm(self.w_gates, s, out=self.gates)  # (4D, B) rows [i, f, g, o]
+        gates[: 2 * d].sigmoid_()
+        gates[2 * d : 3 * d].tanh_()
+        gates[3 * d :].sigmoid_()
+        self.c.mul_(gates[d : 2 * d]).addcmul_(gates[:d], gates[2 * d : 3 * d])
+        torch.mul(gates[3 * d :], torch.tanh(self.c, out=self.tanh_c), out=s[:d])
+        return s
+
+    def state(self) -> tuple[Tensor, Tensor]:
+        """(h, c), each (B, D)."""
+        return self.S[: self.d].t().contiguous(), self.c.t().contiguous()
+
+
+def cell_weights(cell: nn.LSTMCell) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(w_ih, w_hh, b_ih, b_hh) of an ``nn.LSTMCell``, as :class:`InferenceCell` takes them."""
+    return cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh
+
+
+class _InferenceDecoder:
+    """The decoder cell and head of :class:`LSTMFollower` for inference (a forward-only
+    :class:`~editfollower.physics.FusedStep`, see :class:`InferenceCell`)."""
+
+    need_grad = False
+    inputs: tuple[Tensor, ...] = ()
+
+    def __init__(self, model: LSTMFollower, h0: Tensor, c0: Tensor, z: Tensor | None) -> None:
+        first, last = model.head[0], model.head[2]
+        self.cell = InferenceCell(cell_weights(model.decoder), h0, c0, z)
+        self.mean, self.std = model.state_mean, model.state_std
+        d = h0.shape[1]
+        with torch.no_grad():  # the head's columns [h, x]
+            self.w_first = self.cell.stack(first.weight[:, :d], first.weight[:, d:], first.bias)
+            self.w2, self.b2 = last.weight.detach(), last.bias.detach().unsqueeze(1)  # (1, D), (1, 1)
+        self.features = h0.new_empty(d, h0.shape[0])
+
+    def forward(self, k: int, observation: Tensor) -> Tensor:
+        s = self.cell.step(observation, self.mean, self.std)
+        a = torch.mm(self.w_first, s, out=self.features).tanh_()  # the new h and this step's x
+        t = torch.addmm(self.b2, self.w2, a).div_(ACCEL_LIMIT).tanh_()
+        return t.mul_(ACCEL_LIMIT).squeeze(0)
+
+    def backward(self, k: int, d_command: Tensor) -> Tensor:
+        raise RuntimeError("lstm.py: an inference step has no backward; begin it with gradients enabled")
+
+    def gradients(self) -> tuple[Tensor | None, ...]:
+        raise RuntimeError("lstm.py: an inference step has no backward; begin it with gradients enabled")
+
+
 def history_lstm(config: ModelConfig, n_inputs: int) -> nn.LSTM:
     """The encoder LSTM over the history (B, H, n_inputs) that ``lstm`` and ``lstm_idm`` share."""
     return nn.LSTM(
@@ -249,12 +363,15 @@ class LSTMFollower(CarFollowingModel):
         command = bounded_acceleration(self.head(torch.cat([h, x], dim=-1)).squeeze(-1))
         return command, (h, c, psi)
 
-    def fused_begin(self, history: Tensor, psi: Tensor | None, horizon: int) -> _FusedDecoder:
+    def fused_begin(self, history: Tensor, psi: Tensor | None, horizon: int) -> _FusedDecoder | _InferenceDecoder:
         """The fused path of :func:`~editfollower.physics.rollout`: encode the history (B, H, 4), then a
-        :class:`~editfollower.physics.FusedStep` for ``horizon`` steps with the same numbers as :meth:`step`."""
+        :class:`~editfollower.physics.FusedStep` for ``horizon`` steps with the same numbers as :meth:`step`
+        (with gradients disabled, the forward-only :class:`_InferenceDecoder`)."""
         h, c, psi = self.begin(history, psi)
         z = None
         if self.config.conditioned:
             with torch.no_grad():
                 z = self.standardize_psi(psi)
+        if not torch.is_grad_enabled():
+            return _InferenceDecoder(self, h, c, z)
         return _FusedDecoder(self, h, c, z)

@@ -22,7 +22,14 @@ from torch import Tensor, nn
 
 from editfollower.models.base import CarFollowingModel, ModelConfig
 from editfollower.models.idm import IDM_LR_MULTIPLIER
-from editfollower.models.lstm import _cell_backward, _cell_forward, history_lstm, lstm_final_state
+from editfollower.models.lstm import (
+    InferenceCell,
+    _cell_backward,
+    _cell_forward,
+    cell_weights,
+    history_lstm,
+    lstm_final_state,
+)
 from editfollower.physics import (
     ACCEL_LIMIT,
     IDM_BOUNDS,
@@ -206,6 +213,47 @@ class _FusedIDMDecoder:
         return (self.lam_h, self.lam_c, d_w_ih, d_w_hh, d_gate_bias, d_gate_bias.clone(), d_w_t, d_trunk_bias, *heads)
 
 
+class _InferenceIDMDecoder:
+    """Decoder cell, trunk, parameter heads and IDM of :class:`LSTMIDMFollower` (``idm_per_step``) for inference:
+    a forward-only :class:`~editfollower.physics.FusedStep` in :class:`~editfollower.models.lstm.InferenceCell`'s
+    transposed layout; the IDM is :func:`~editfollower.physics.idm_acceleration` itself."""
+
+    need_grad = False
+    inputs: tuple[Tensor, ...] = ()
+
+    def __init__(self, model: LSTMIDMFollower, h0: Tensor, c0: Tensor, z: Tensor | None) -> None:
+        self.cell = InferenceCell(cell_weights(model.decoder), h0, c0, z)
+        self.mean, self.std = model.state_mean, model.state_std
+        trunk, d = model.trunk[0], h0.shape[1]
+        heads = [model.param_head] + ([model.slope_head] if z is not None else [])
+        with torch.no_grad():  # the trunk sees h and psi, not the state x
+            w_x = None
+            if z is not None:
+                w_x = torch.cat([trunk.weight.new_zeros(d, N_STATE_FEATURES), trunk.weight[:, d:]], dim=1)
+            self.w_trunk = self.cell.stack(trunk.weight[:, :d], w_x, trunk.bias)
+            self.w_head = torch.cat([head.weight for head in heads])  # (6 or 12, D)
+            self.b_head = torch.cat([head.bias for head in heads]).unsqueeze(1)  # (6 or 12, 1)
+            self.lo, self.scale = _bounds(h0)
+        self.z = z  # (B,) standardized psi or None
+        self.features = h0.new_empty(d, h0.shape[0])
+
+    def forward(self, k: int, observation: Tensor) -> Tensor:
+        s = self.cell.step(observation, self.mean, self.std)
+        features = torch.mm(self.w_trunk, s, out=self.features).tanh_()  # (D, B)
+        raw = torch.addmm(self.b_head, self.w_head, features)  # (6 or 12, B)
+        if self.z is not None:  # param_head + z slope_head
+            raw = torch.addcmul(raw[:N_IDM], self.z, raw[N_IDM:])
+        params = IDMParams(*raw.sigmoid_().mul_(self.scale).add_(self.lo).unbind(0))  # IDMParams.from_raw
+        gap, v_leader, v = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))
+        return idm_acceleration(gap, v, v_leader, params)
+
+    def backward(self, k: int, d_command: Tensor) -> Tensor:
+        raise RuntimeError("lstm_idm.py: an inference step has no backward; begin it with gradients enabled")
+
+    def gradients(self) -> tuple[Tensor | None, ...]:
+        raise RuntimeError("lstm_idm.py: an inference step has no backward; begin it with gradients enabled")
+
+
 class _FusedIDMEvent:
     """The horizon of :class:`LSTMIDMFollower` with one IDM parameter set per event (``idm_per_step=False``) as
     a :class:`~editfollower.physics.FusedStep`; its one input is the raw parameters (B, 6) the encoder chose."""
@@ -294,7 +342,9 @@ class LSTMIDMFollower(CarFollowingModel):
         gap, v_leader, v = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))
         return idm_acceleration(gap, v, v_leader, params), (h, c, psi, params)
 
-    def fused_begin(self, history: Tensor, psi: Tensor | None, horizon: int) -> _FusedIDMDecoder | _FusedIDMEvent:
+    def fused_begin(
+        self, history: Tensor, psi: Tensor | None, horizon: int
+    ) -> _FusedIDMDecoder | _InferenceIDMDecoder | _FusedIDMEvent:
         """The fused path of :func:`~editfollower.physics.rollout`: encode the history (B, H, 4), then a
         :class:`~editfollower.physics.FusedStep` for ``horizon`` steps with the same numbers as :meth:`step`."""
         h, c = lstm_final_state(self.encoder, self.inputs(history, psi))
@@ -304,6 +354,8 @@ class LSTMIDMFollower(CarFollowingModel):
         if self.config.conditioned:
             with torch.no_grad():
                 z = self.standardize_psi(psi)
+        if not torch.is_grad_enabled():
+            return _InferenceIDMDecoder(self, h, c, z)
         return _FusedIDMDecoder(self, h, c, z)
 
     def idm_parameters(self, history: Tensor, psi: Tensor | None) -> IDMParams:
