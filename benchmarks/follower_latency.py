@@ -7,8 +7,9 @@
   history, re-begins, the filter).
 - Throughput: :func:`~editfollower.sim.simulate.simulate` of 1024 followers (psi factors 0.5 ... 1.5; a
   baseline: one platoon of 1024) behind a sine leader, physics and filter included, in vehicle-steps per second;
-  with the default re-begin every training horizon and, for the recurrent models, with ``refresh_s=inf``
-  (re-begun only when psi changes: see the Follower docstring for what that changes); the best of
+  with the re-begins ``Follower.load`` picks for the model (:func:`~editfollower.follower.default_refresh_s`:
+  none for ``lstm`` and per-step ``lstm_idm``, every training horizon for the others) and, for the models that
+  run on, also re-begun every horizon (see the Follower docstring for what that changes); the best of
   ``--repeats`` runs; on ``--threads`` torch threads (1 by default; the latency is always timed on one).
 - ``--generic`` adds the same figures with ``Follower(fused=False)`` (the model's generic ``step``), measured in
   the same process, for a before/after on the same (possibly busy) machine.
@@ -22,6 +23,7 @@ the weights). Usage::
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 
@@ -29,12 +31,12 @@ import numpy as np
 import torch
 
 from editfollower.checkpoint import load_checkpoint
-from editfollower.follower import Follower
+from editfollower.follower import Follower, default_refresh_s
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
 from editfollower.sim.profiles import sine
 from editfollower.sim.simulate import simulate
 from editfollower.synthetic import idm_population
-from editfollower.windows import Normalization, make_windows
+from editfollower.windows import HORIZON_S, HZ, Normalization, make_windows
 
 DEFAULT_MODELS = [
     ModelConfig("lstm_idm", conditioned=True, metric="headway"),
@@ -43,7 +45,6 @@ DEFAULT_MODELS = [
     ModelConfig("idm"),
 ]
 WARMUP_STEPS = 200
-RECURRENT = ("lstm", "lstm_idm")  # models whose decoder state can run on without a re-begin
 
 
 def untrained_models() -> list[CarFollowingModel]:
@@ -135,14 +136,16 @@ def measure(model: CarFollowingModel, args: argparse.Namespace, fused: bool) -> 
     generic = model_step_latency(follower, args.steps, fused=False)
     fused_step = model_step_latency(follower, args.steps, fused=True) if fused else None
     torch.set_num_threads(args.threads)
-    rate = throughput(Follower(model, fused=fused), args.batch, args.sim_steps, args.repeats)
-    rate_inf = "-"
-    if model.config.name in RECURRENT:
-        endless = Follower(model, fused=fused, refresh_steps=10**9)  # Follower.load(refresh_s=math.inf)
-        rate_inf = f"{throughput(endless, args.batch, args.sim_steps, args.repeats):.3g}"
+    refresh_s = default_refresh_s(model.config)  # what Follower.load picks for this model
+    refresh = 10**9 if math.isinf(refresh_s) else round(refresh_s * HZ)
+    rate = throughput(Follower(model, fused=fused, refresh_steps=refresh), args.batch, args.sim_steps, args.repeats)
+    rate_horizon = "-"
+    if math.isinf(refresh_s):  # also re-begun every training horizon, as the others are
+        every = Follower(model, fused=fused, refresh_steps=round(HORIZON_S * HZ))
+        rate_horizon = f"{throughput(every, args.batch, args.sim_steps, args.repeats):.3g}"
     torch.set_num_threads(1)
     name = model.config.display_name + ("" if fused else " (generic)")
-    return [name, _ms(latency), _ms(latency, 99), _ms(generic), _ms(fused_step), f"{rate:.3g}", rate_inf]
+    return [name, _ms(latency), _ms(latency, 99), _ms(generic), _ms(fused_step), f"{rate:.3g}", rate_horizon]
 
 
 def main() -> None:
@@ -162,7 +165,7 @@ def main() -> None:
         f"thread(s) of {os.cpu_count()} CPUs"
     )
     header = ["model", "step p50", "step p99", "model.step p50", "fused p50"]
-    header += [f"batch {args.batch} [veh-steps/s]", f"batch {args.batch}, refresh inf"]
+    header += [f"batch {args.batch} [veh-steps/s]", f"batch {args.batch}, re-begun every {HORIZON_S:g} s"]
     widths = [28, 9, 9, 15, 10, 26, 22]
     print(" ".join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(zip(header, widths, strict=True))))
     for model in models:

@@ -19,6 +19,7 @@ from editfollower.follower import (
     ObservationError,
     SafetyConfig,
     SafetyFilter,
+    default_refresh_s,
     safe_speed,
 )
 from editfollower.models import ModelConfig, build_model
@@ -75,6 +76,8 @@ def test_load_reads_rate_history_and_horizon_from_the_checkpoint(checkpoints, no
     # a per-step LSTM_IDM's state runs on (re-begun only when psi changes); the transformer re-begins every horizon
     assert (follower.dt, follower.history_steps, follower.refresh_steps) == (0.1, 40, 10**9)
     assert Follower.load(checkpoints["Edit_Transformer"]).refresh_steps == 110
+    assert math.isinf(default_refresh_s(ModelConfig("lstm"))) and default_refresh_s(ModelConfig("transformer")) == 11
+    assert default_refresh_s(ModelConfig("lstm_idm", idm_per_step=False), horizon_s=8.0) == 8.0  # re-picks its IDM
     assert follower.psi == pytest.approx(normalization.psi_median["headway"])
     assert follower.psi_factor == 1.0
     payload = checkpoint_payload(make_model(EDIT_LSTM_IDM, normalization), {"hz": 25.0, "history_s": 2.0}, "x")

@@ -70,7 +70,7 @@ import torch
 
 from editfollower.checkpoint import Checkpoint, load_checkpoint
 from editfollower.errors import DataError, EditFollowerError
-from editfollower.models import CarFollowingModel
+from editfollower.models import CarFollowingModel, ModelConfig
 from editfollower.physics import ACCEL_LIMIT
 from editfollower.types import N_STATE_FEATURES, Feature
 from editfollower.windows import HISTORY_S, HORIZON_S, HZ
@@ -331,8 +331,7 @@ class Follower:
         hz = float(train.get("hz", HZ))
         history = max(1, round(float(train.get("history_s", HISTORY_S)) * hz))
         if refresh_s is None:
-            runs_on = ck.config.name == "lstm" or (ck.config.name == "lstm_idm" and ck.config.idm_per_step)
-            refresh_s = math.inf if runs_on else float(train.get("horizon_s", HORIZON_S))
+            refresh_s = default_refresh_s(ck.config, float(train.get("horizon_s", HORIZON_S)))
         if not refresh_s > 0:
             raise EditFollowerError(f"follower: refresh_s must be positive, got {refresh_s}")
         refresh = 10**9 if math.isinf(refresh_s) else max(1, round(refresh_s * hz))
@@ -573,6 +572,13 @@ class Follower:
         self._state = fused if fused is not None else self.model.begin(history, self._psi_t)
         self._steps = 0
         self._psi_changed = False
+
+
+def default_refresh_s(config: ModelConfig, horizon_s: float = HORIZON_S) -> float:
+    """Seconds between re-begins that :meth:`Follower.load` picks for a model: never (``math.inf``) for ``lstm``
+    and per-step ``lstm_idm``, whose state runs on as in training; the training ``horizon_s`` for the others."""
+    runs_on = config.name == "lstm" or (config.name == "lstm_idm" and config.idm_per_step)
+    return math.inf if runs_on else float(horizon_s)
 
 
 def _position_budget(model: CarFollowingModel, history_steps: int) -> int:
