@@ -1,4 +1,5 @@
-"""Test setup: a fixed, small torch thread count (the default made small recurrent models up to 20x slower)."""
+"""Test setup: a fixed, small torch thread count (the default made small recurrent models up to 20x slower), and
+the one trained model that several modules share."""
 
 import os
 
@@ -6,6 +7,23 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+import pytest
 import torch
 
 torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def knob_run(tmp_path_factory):
+    """A headway Edit_LSTM_IDM trained for a few seconds on 64 synthetic IDM drivers whose parameters follow an
+    aggressiveness level k (tests/test_knob_synthetic.py checks that its knob orders them), trained once per
+    session: (its run directory, read-only, the events, their (64,) k)."""
+    from editfollower.models import ModelConfig
+    from editfollower.synthetic import idm_population
+    from editfollower.train import TrainConfig, train
+
+    events, k = idm_population(64, seed=0)
+    out = tmp_path_factory.mktemp("knob") / "edit_lstm_idm_headway"
+    config = TrainConfig(epochs=10, batch_size=64, alpha=1.0, patience=100, seed=0)
+    train(ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=16), events, out, config, progress=False)
+    return out, events, k

@@ -33,8 +33,6 @@ from editfollower.experiments.controllability import (
 from editfollower.models import ModelConfig, build_model
 from editfollower.physics import IDM_DEFAULTS, IDMParams, idm_acceleration
 from editfollower.plots import gaussian_kde, scott_bandwidth
-from editfollower.synthetic import idm_population
-from editfollower.train import TrainConfig, train
 from editfollower.windows import Normalization, make_windows
 
 FACTORS = (0.5, 0.75, 1.0, 1.25, 1.5)
@@ -42,19 +40,18 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture(scope="module")
-def population():
-    return idm_population(64, seed=0)
+def population(knob_run):
+    _, events, k = knob_run
+    return events, k
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, population):
-    """A benchmark-like tree: seed0/edit_lstm_idm_headway (trained, tests/test_knob_synthetic.py's recipe) and
-    seed0/lstm (an untrained baseline: enough to be found and skipped)."""
+def runs(tmp_path_factory, knob_run, population):
+    """A benchmark-like tree: seed0/edit_lstm_idm_headway (tests/conftest.py's knob_run, the model
+    tests/test_knob_synthetic.py checks) and seed0/lstm (an untrained baseline: enough to be found and skipped)."""
     events, _ = population
     root = tmp_path_factory.mktemp("runs")
-    config = TrainConfig(epochs=10, batch_size=64, alpha=1.0, patience=100, seed=0)
-    model = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=16)
-    train(model, events, root / "seed0" / "edit_lstm_idm_headway", config, progress=False)
+    shutil.copytree(knob_run[0], root / "seed0" / "edit_lstm_idm_headway")
     baseline = build_model(ModelConfig("lstm", hidden=8), Normalization.fit(make_windows(events[:8])))
     save_checkpoint(root / "seed0" / "lstm" / "model.pt", checkpoint_payload(baseline, {}, ""))
     return root

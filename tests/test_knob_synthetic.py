@@ -7,10 +7,8 @@ from editfollower.checkpoint import load_checkpoint
 from editfollower.data.split import split_events
 from editfollower.labels import label_events
 from editfollower.metrics import behaved, run, sweep
-from editfollower.models import ModelConfig
 from editfollower.stats import spearman
 from editfollower.synthetic import idm_population
-from editfollower.train import TrainConfig, train
 from editfollower.windows import make_windows
 
 
@@ -21,11 +19,8 @@ def test_population_headway_psi_follows_aggressiveness():
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    events, k = idm_population(64, seed=0)
-    out = tmp_path_factory.mktemp("knob")
-    config = TrainConfig(epochs=10, batch_size=64, alpha=1.0, patience=100, seed=0)
-    train(ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=16), events, out, config, progress=False)
+def trained(knob_run):
+    out, events, k = knob_run  # tests/conftest.py: trained once per session
     return load_checkpoint(out / "last.pt"), events, k
 
 

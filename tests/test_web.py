@@ -22,8 +22,6 @@ from editfollower.errors import EditFollowerError
 from editfollower.follower import Follower
 from editfollower.models import ModelConfig, build_model
 from editfollower.sim.simulate import simulate
-from editfollower.synthetic import idm_population
-from editfollower.train import TrainConfig, train
 from editfollower.web.engine import (
     SYNTHETIC_SCENARIOS,
     WARMUP_S,
@@ -45,16 +43,14 @@ RUN_DIR = Path("runs/fhwa/benchmark/runs")  # the pipeline's layout, relative to
 
 
 @pytest.fixture(scope="module")
-def project(tmp_path_factory) -> Path:
+def project(tmp_path_factory, knob_run) -> Path:
     """A project directory as the README's main command leaves it: runs/fhwa/.../seed0/edit_lstm_idm_headway
     (a headway Edit_LSTM_IDM trained on synthetic drivers, tests/test_knob_synthetic.py's recipe, so more
     discourtesy means a shorter gap), seed0/lstm (an untrained baseline) and seed1/edit_broken (a corrupt file);
     plus two event stores, one with two events and one empty."""
     root = tmp_path_factory.mktemp("project")
-    events, _ = idm_population(64, seed=0)
-    config = TrainConfig(epochs=10, batch_size=64, alpha=1.0, patience=100, seed=0)
-    model = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=16)
-    train(model, events, root / RUN_DIR / "seed0" / "edit_lstm_idm_headway", config, progress=False)
+    trained, events, _ = knob_run  # tests/conftest.py: trained once per session
+    shutil.copytree(trained, root / RUN_DIR / "seed0" / "edit_lstm_idm_headway")
     baseline = build_model(ModelConfig("lstm", hidden=8), Normalization.fit(make_windows(events[:8])))
     save_checkpoint(root / RUN_DIR / "seed0" / "lstm" / "model.pt", checkpoint_payload(baseline, {}, ""))
     broken = root / RUN_DIR / "seed1" / "edit_broken" / "model.pt"
