@@ -274,6 +274,22 @@ def test_a_recorded_history_starts_the_model_from_real_context(checkpoints):
         recorded.reset(history=-np.ones((40, 4)))
 
 
+def test_a_re_begin_starts_from_the_last_h_observations_in_order(checkpoints):
+    """Re-begun every 10 steps with a 4-step rolling history (it wraps between re-begins): the command at a
+    re-begin is that of a fresh follower given those 4 observations as its recorded history."""
+    gap, v_ego, v_lead = scripted(3, 31, seed=11)
+    model = Follower.load(checkpoints["Edit_LSTM"]).model
+    rolling = Follower(model, history_steps=4, refresh_steps=10, safety=None)
+    commands = _run_follower(rolling, gap, v_ego, v_lead, scalars=False)
+    for k in (10, 20, 30):  # the re-begins after the first
+        window = slice(k - 3, k + 1)
+        history = np.stack([gap[window], v_lead[window], v_ego[window], v_lead[window] - v_ego[window]], -1)
+        fresh = Follower(model, history_steps=4, refresh_steps=10, safety=None)
+        fresh.reset(history=history.transpose(1, 0, 2))  # (N, H, 4)
+        np.testing.assert_allclose(fresh.step(gap[k], v_ego[k], v_lead[k]), commands[k], rtol=0, atol=1e-6)
+    assert np.abs(commands[10] - commands[9]).max() > 1e-4  # the model acts and the state was swapped
+
+
 def test_the_transformer_runs_past_its_position_table(checkpoints):
     follower = Follower.load(checkpoints["Edit_Transformer"], refresh_s=math.inf)
     assert follower.refresh_steps == MAX_POSITIONS - follower.history_steps

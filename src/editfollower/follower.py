@@ -424,14 +424,15 @@ class Follower:
 
     def _allocate(self, n: int) -> None:
         """Buffers for n vehicles: the observation and the rolling history, as torch tensors sharing numpy memory
-        (writing a few numbers through numpy is much cheaper than through torch indexing)."""
+        (writing a few numbers through numpy is much cheaper than through torch indexing). The history is
+        time-major, (H, N, 4), so that each step writes one contiguous slot."""
         psi_n = self._psi.shape[0] if self._psi.ndim == 1 else None
         if psi_n is not None and psi_n != n:
             raise ObservationError(f"{n} vehicles observed, but psi was set for {psi_n}")
         self._n = n
         self._obs_np = np.zeros((n, N_STATE_FEATURES), dtype=np.float32)
         self._obs = torch.from_numpy(self._obs_np)
-        self._hist_np = np.zeros((n, self.history_steps, N_STATE_FEATURES), dtype=np.float32)
+        self._hist_np = np.zeros((self.history_steps, n, N_STATE_FEATURES), dtype=np.float32)
         self._hist = torch.from_numpy(self._hist_np)
         self._ring = 0  # next slot of the rolling history (its oldest row)
         self._psi_t: torch.Tensor | None = None
@@ -548,21 +549,22 @@ class Follower:
     def _record(self, obs: np.ndarray) -> None:
         """Append the observation to the rolling history; at the very start, fill it (steady or recorded)."""
         if self._state is None and self._given_history is not None:
-            self._hist_np[:] = self._given_history  # its last row is this observation's state
+            self._hist_np[:] = self._given_history.transpose(1, 0, 2)  # its last row is this observation's state
             self._given_history = None
             self._ring = 0
         elif self._state is None:
-            self._hist_np[:] = obs[:, None, :]  # steady history: H copies of the first observation
+            self._hist_np[:] = obs  # steady history: H copies of the first observation
             self._ring = 0
         else:
-            self._hist_np[:, self._ring] = obs
+            self._hist_np[self._ring] = obs
             self._ring = (self._ring + 1) % self.history_steps
 
     def _begin(self) -> None:
         """(Re-)begin the model from the rolling history, oldest row first, with the current psi: its fused step
         for the next ``refresh_steps`` steps (if it offers one), else its generic state."""
         r = self._ring
-        history = torch.cat([self._hist[:, r:], self._hist[:, :r]], dim=1) if r else self._hist.clone()
+        ordered = torch.cat([self._hist[r:], self._hist[:r]]) if r else self._hist
+        history = ordered.transpose(0, 1).contiguous()  # (N, H, 4), oldest first
         if self.conditioned:
             self._psi_t = torch.from_numpy(np.broadcast_to(self._psi, (self._n,)).astype(np.float32))
         # horizon: the most steps the fused step will be asked for before the next begin (10**9 for refresh_s=inf;
