@@ -61,16 +61,17 @@ MODEL_NAMES: tuple[str, ...] = tuple(ARCHITECTURES)
 BASELINE_ONLY: frozenset[str] = frozenset({"idm"})
 #: Share of the time left that goes to training; the rest covers windows and evaluation.
 BUDGET_FRACTION = 0.9
-#: Seconds per training epoch of (architecture, Edit_) measured on the bundled FHWA events (about 1600 training
-#: windows, default settings, one CPU thread): the prior by which the budget is shared out.
+#: Seconds per training epoch of (architecture, Edit_) on the bundled FHWA events (about 1600 training windows,
+#: default settings: five extra psi requests for Edit_), medians of the 5-seed benchmark's epochs, two processes
+#: of one thread on a 2-core machine (the pipeline's setting): the prior by which the budget is shared out.
 EPOCH_SECONDS: dict[tuple[str, bool], float] = {
-    ("idm", False): 0.4,
-    ("lstm", False): 1.4,
-    ("lstm", True): 4.4,
-    ("lstm_idm", False): 0.7,
-    ("lstm_idm", True): 2.1,
-    ("transformer", False): 19.5,
-    ("transformer", True): 36.0,
+    ("idm", False): 0.8,
+    ("lstm", False): 1.6,
+    ("lstm", True): 5.7,
+    ("lstm_idm", False): 1.6,
+    ("lstm_idm", True): 5.7,
+    ("transformer", False): 10.4,
+    ("transformer", True): 48.0,
 }
 
 
