@@ -139,7 +139,8 @@ class FusedStep(Protocol):
 
     :func:`rollout` calls ``forward(k, observation)`` for k = 0 ... F-1 without autograd, then, if a gradient is
     needed, ``backward(k, d_command)`` for k = F-1 ... 0 and finally ``gradients()``. The step keeps its own
-    recurrent state and that state's adjoint.
+    recurrent state and that state's adjoint. One begun with gradients disabled may be forward-only (the LSTM
+    models' inference steps: their ``backward`` raises).
 
     Attributes:
         inputs: the tensors the horizon depends on (recurrent start state, weights); ``gradients`` returns their
