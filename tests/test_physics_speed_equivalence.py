@@ -162,7 +162,7 @@ def test_fast_path_is_deterministic_and_no_grad_gives_the_same(name, windows, mo
         assert torch.equal(getattr(first[0], field), getattr(second[0], field))
     for key, grad in first[1].items():
         assert torch.equal(grad, second[1][key]), key
-    with torch.no_grad():  # evaluation keeps nothing for a backward; same numbers
+    with torch.no_grad():  # evaluation keeps nothing for a backward
         out = rollout(model, windows.history, windows.leader_speed, windows.dt, windows.psi["speed"])
     if name == "lstm":  # the forward-only inference step: the same arithmetic regrouped, equal to float rounding
         torch.testing.assert_close(out.speed, first[0].speed, rtol=0, atol=1e-5)
@@ -350,7 +350,7 @@ def test_fused_lstm_idm_float32_default_size_and_no_grad(per_step, windows, monk
     reference = _run(model, guard, "reference", torch.float32, monkeypatch)
     fast = _run(model, guard, "fast", torch.float32, monkeypatch)
     _compare(fast, reference, rtol=1e-5, atol=1e-4)
-    with torch.no_grad():  # evaluation keeps nothing for a backward; same numbers
+    with torch.no_grad():  # evaluation keeps nothing for a backward
         out = rollout(model, guard.history, guard.leader_speed, guard.dt, guard.psi["speed"])
     # the forward-only inference cells (encoder, and the per-step decoder): the same arithmetic regrouped
     for field in ("speed", "gap", "acceleration", "command"):
