@@ -31,12 +31,12 @@ import numpy as np
 import torch
 
 from editfollower.checkpoint import load_checkpoint
-from editfollower.follower import Follower, default_refresh_s
+from editfollower.follower import Follower, default_refresh_s, refresh_steps
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
 from editfollower.sim.profiles import sine
 from editfollower.sim.simulate import simulate
 from editfollower.synthetic import idm_population
-from editfollower.windows import HORIZON_S, HZ, Normalization, make_windows
+from editfollower.windows import HORIZON_S, Normalization, make_windows
 
 DEFAULT_MODELS = [
     ModelConfig("lstm_idm", conditioned=True, metric="headway"),
@@ -137,11 +137,11 @@ def measure(model: CarFollowingModel, args: argparse.Namespace, fused: bool) -> 
     fused_step = model_step_latency(follower, args.steps, fused=True) if fused else None
     torch.set_num_threads(args.threads)
     refresh_s = default_refresh_s(model.config)  # what Follower.load picks for this model
-    refresh = 10**9 if math.isinf(refresh_s) else round(refresh_s * HZ)
-    rate = throughput(Follower(model, fused=fused, refresh_steps=refresh), args.batch, args.sim_steps, args.repeats)
+    follower = Follower(model, fused=fused, refresh_steps=refresh_steps(refresh_s))
+    rate = throughput(follower, args.batch, args.sim_steps, args.repeats)
     rate_horizon = "-"
     if math.isinf(refresh_s):  # also re-begun every training horizon, as the others are
-        every = Follower(model, fused=fused, refresh_steps=round(HORIZON_S * HZ))
+        every = Follower(model, fused=fused, refresh_steps=refresh_steps(HORIZON_S))
         rate_horizon = f"{throughput(every, args.batch, args.sim_steps, args.repeats):.3g}"
     torch.set_num_threads(1)
     name = model.config.display_name + ("" if fused else " (generic)")

@@ -334,7 +334,7 @@ class Follower:
             refresh_s = default_refresh_s(ck.config, float(train.get("horizon_s", HORIZON_S)))
         if not refresh_s > 0:
             raise EditFollowerError(f"follower: refresh_s must be positive, got {refresh_s}")
-        refresh = 10**9 if math.isinf(refresh_s) else max(1, round(refresh_s * hz))
+        refresh = refresh_steps(refresh_s, hz)
         return cls(ck.model, dt=1.0 / hz, history_steps=history, refresh_steps=refresh, safety=safety, fused=fused)
 
     # -- the knob ---------------------------------------------------------------------------------------------
@@ -581,6 +581,11 @@ def default_refresh_s(config: ModelConfig, horizon_s: float = HORIZON_S) -> floa
     and per-step ``lstm_idm``, whose state runs on as in training; the training ``horizon_s`` for the others."""
     runs_on = config.name == "lstm" or (config.name == "lstm_idm" and config.idm_per_step)
     return math.inf if runs_on else float(horizon_s)
+
+
+def refresh_steps(refresh_s: float, hz: float = HZ) -> int:
+    """Steps between re-begins for ``refresh_s`` seconds at ``hz`` [1/s]: at least 1; 10**9 (never) for inf."""
+    return 10**9 if math.isinf(refresh_s) else max(1, round(refresh_s * hz))
 
 
 def _position_budget(model: CarFollowingModel, history_steps: int) -> int:
