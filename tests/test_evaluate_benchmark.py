@@ -32,7 +32,16 @@ from editfollower.experiments.evaluate import (
 )
 from editfollower.metrics import run, spacing_mse
 from editfollower.models import ModelConfig
-from editfollower.tables import Cell, accuracy_table, best_rows, safety_table, to_csv, to_latex, to_markdown
+from editfollower.tables import (
+    Cell,
+    accuracy_table,
+    best_rows,
+    knob_notes,
+    safety_table,
+    to_csv,
+    to_latex,
+    to_markdown,
+)
 from editfollower.train import TrainConfig, train
 from editfollower.windows import make_windows
 from tests.helpers import make_event
@@ -204,6 +213,39 @@ def test_safety_table_leak_free_and_controllability_columns():
     assert best[(1, "sweep_spearman")] == {0} and (0, "sweep_spearman") not in best
     assert best[(0, "collision_rate")] == {0, 1}
     assert "| *Headway-based Courtesy* |" in to_markdown(table)
+
+
+def test_knob_notes_say_which_knobs_work_and_when_the_budget_cut_training():
+    def edit(name, metric, seed, spearman, wrong, ratio, **extra):
+        record = {"name": name, "conditioned": True, "metric": metric, "seed": seed, "sweep_spearman": spearman}
+        record.update({"wrong_way_fraction": wrong, "behaved_ratio": ratio, **extra})
+        return record
+
+    shortens = {"time_gap_monotone": 1.0, "time_gap_change_s": -1.2}
+    records = [
+        edit("lstm", "speed", 0, 0.95, 0.0, 1.8),
+        edit("lstm", "speed", 1, 0.91, 0.04, 1.6),
+        # the mean misses the Spearman and wrong-way aims though seed 0 alone would meet them
+        edit("transformer", "speed", 0, 0.95, 0.0, 1.6, train_stop_reason="early_stopping", train_epochs_run=20),
+        edit("transformer", "speed", 1, 0.4, 0.3, 1.6, train_stop_reason="budget", train_epochs_run=1),
+        edit("lstm", "headway", 0, 1.0, 0.0, 2.8, **shortens),
+        # a strong knob that lengthens the time gap: more headway-discourtesy must mean closer following
+        edit("lstm_idm", "headway", 0, 1.0, 0.0, 2.8, time_gap_monotone=1.0, time_gap_change_s=0.4),
+        edit("lstm_idm", "speed", 0, float("nan"), float("nan"), float("nan")),  # nothing moved
+        {"name": "idm", "conditioned": False, "metric": None, "seed": 0},  # baselines have no knob
+    ]
+    notes = knob_notes(records)
+    assert notes[0].endswith("for 2 of 5 Edit_ models: Edit_LSTM (speed), Edit_LSTM (headway).")
+    transformer = next(n for n in notes if n.startswith("Edit_Transformer (speed)"))
+    assert "Spearman 0.675 (aim >= 0.9); wrong way 15 % (aim <= 5 %)." in transformer
+    assert "ratio" not in transformer  # 1.6 meets its aim
+    assert "The time budget stopped 1 of 2 runs after 1 epoch:" in transformer
+    headway = next(n for n in notes if n.startswith("Edit_LSTM_IDM (headway)"))
+    assert "time gap not shortened monotonically (change 0.4 s)" in headway and "budget" not in headway
+    stuck = next(n for n in notes if n.startswith("Edit_LSTM_IDM (speed)"))
+    assert "Spearman - (aim" in stuck and "wrong way" in stuck and "ratio 1.5x/0.5x -" in stuck
+    assert knob_notes([records[-1]]) == []  # no Edit_ model, nothing to say
+    assert safety_table(records).notes == notes
 
 
 def test_plan_runs_order():

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from editfollower.files import atomic_write
+from editfollower.metrics import KNOB_AIMS
 
 #: Architecture order of the rows, and their table names.
 ARCHITECTURES: dict[str, str] = {"idm": "IDM", "lstm": "LSTM", "lstm_idm": "LSTM_IDM", "transformer": "Transformer"}
@@ -385,7 +386,65 @@ def safety_table(records: Sequence[Mapping[str, Any]]) -> Table:
         f"event's recorded history) and controllability "
         f"(psi x 0.5 ... 1.5), test split, mean ± sd over {_seeds(records)} grouped split seeds"
     )
-    return Table(caption, columns, blocks)
+    return Table(caption, columns, blocks, notes=knob_notes(records))
+
+
+def _knob_misses(runs: Sequence[Mapping[str, Any]], metric: str) -> list[str]:
+    """The knob aims one Edit_ model misses on its mean over seeds, as text (empty when it meets them all)."""
+
+    def mean(key: str) -> float:
+        return Cell.of(r.get(key) for r in runs).mean
+
+    spearman, wrong, ratio = mean("sweep_spearman"), mean("wrong_way_fraction"), mean("behaved_ratio")
+    misses = []
+    if not spearman >= KNOB_AIMS["sweep_spearman"]:  # NaN (nothing moved) misses too
+        misses.append(f"Spearman {format_number(spearman)} (aim >= {KNOB_AIMS['sweep_spearman']:g})")
+    if not wrong <= KNOB_AIMS["wrong_way_fraction"]:
+        misses.append(f"wrong way {100 * wrong:.3g} % (aim <= {100 * KNOB_AIMS['wrong_way_fraction']:g} %)")
+    if not ratio >= KNOB_AIMS["behaved_ratio"]:
+        misses.append(f"ratio 1.5x/0.5x {format_number(ratio)} (aim >= {KNOB_AIMS['behaved_ratio']:g})")
+    if metric == "headway":  # more discourtesy must mean closer following, at every step of the sweep
+        monotone = [r.get("time_gap_monotone") for r in runs]
+        change = mean("time_gap_change_s")
+        if not all(m is not None and m >= 1 for m in monotone) or not change < 0:
+            misses.append(f"mean time gap not shortened monotonically (change {format_number(change)} s)")
+    return misses
+
+
+def knob_notes(records: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Which Edit_ models' knobs work (the aims of :data:`KNOB_AIMS`, means over seeds), and for each one that
+    does not, what it misses and whether the time budget cut its training (a short budget is the usual cause:
+    the pipeline's few minutes give an ``Edit_Transformer`` one or two epochs)."""
+    met, notes = [], []
+    for metric in _metrics(records):
+        for name in _architectures(records):
+            runs = _select(records, name, metric)
+            if not runs:
+                continue
+            label = f"{_label(name, True)} ({metric})"
+            misses = _knob_misses(runs, metric)
+            if not misses:
+                met.append(label)
+                continue
+            cut = [r for r in runs if r.get("train_stop_reason") == "budget"]
+            note = f"{label} misses the knob aims: {'; '.join(misses)}."
+            if cut:
+                epochs = sorted({int(r["train_epochs_run"]) for r in cut if r.get("train_epochs_run") is not None})
+                runs_text = f"{len(cut)} of {len(runs)} runs" if len(runs) > 1 else "its run"
+                if epochs:
+                    span = str(epochs[0]) if len(epochs) == 1 else f"{epochs[0]}-{epochs[-1]}"
+                    runs_text += f" after {span} epoch{'' if epochs == [1] else 's'}"
+                note += f" The time budget stopped {runs_text}: a larger --budget-minutes trains it further."
+            notes.append(note)
+    total = len(met) + len(notes)
+    if total:
+        aims = (
+            f"Spearman >= {KNOB_AIMS['sweep_spearman']:g}, wrong way <= {100 * KNOB_AIMS['wrong_way_fraction']:g} %, "
+            f"ratio 1.5x/0.5x >= {KNOB_AIMS['behaved_ratio']:g}; for headway the time gap shortens monotonically"
+        )
+        summary = f"The knob works (means over seeds: {aims}) for {len(met)} of {total} Edit_ models"
+        notes.insert(0, summary + (f": {', '.join(met)}." if met else "."))
+    return notes
 
 
 def leak_notes(records: Sequence[Mapping[str, Any]]) -> list[str]:

@@ -196,7 +196,12 @@ def _differences(saved: dict[str, Any], current: dict[str, Any]) -> str:
 def _record(evaluation: dict[str, Any], run_id: str) -> dict[str, Any]:
     record = {"run_id": run_id, "seed": evaluation["split_seed"], **flatten_evaluation(evaluation)}
     training = evaluation.get("training", {})
-    record.update({f"train_{k}": training.get(k) for k in ("epochs_run", "best_epoch", "seconds", "budget_minutes")})
+    record.update(
+        {
+            f"train_{k}": training.get(k)
+            for k in ("epochs_run", "best_epoch", "seconds", "budget_minutes", "stop_reason")
+        }
+    )
     record["eval_seconds"] = evaluation.get("eval_seconds")
     return record
 
