@@ -2,6 +2,7 @@
 bold-best on hand-made numbers, an end-to-end benchmark that resumes, and the CLI's one-line errors."""
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -316,9 +317,14 @@ def test_benchmark_end_to_end_and_resume(events, tmp_path):
     stamp = (out / "runs/seed0/idm/model.pt").stat().st_mtime_ns
 
     lines.clear()
-    second = run_benchmark(events, out, progress=False, log=lines.append, **options)
+    # a setting that only Edit_ training reads changed since: only the Edit_ run is said to differ
+    changed = {**options, "train_config": dataclasses.replace(TINY, extra_requests=TINY.extra_requests + 1)}
+    second = run_benchmark(events, out, progress=False, log=lines.append, **changed)
     assert second.trained == 0 and second.skipped == 3
     assert sum("done before, skipped" in line for line in lines) == 3
+    differs = [line for line in lines if "trained with" in line]
+    assert len(differs) == 1 and f"(trained with extra_requests={TINY.extra_requests})" in differs[0]
+    assert "Edit_LSTM_IDM" in differs[0]
     assert (out / "runs/seed0/idm/model.pt").stat().st_mtime_ns == stamp
     assert [r["spacing_mse"] for r in second.records] == [r["spacing_mse"] for r in first.records]
 

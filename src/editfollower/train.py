@@ -45,7 +45,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import torch.distributed as dist
@@ -142,6 +142,17 @@ class TrainConfig:
     knob_weight: float = 10.0
     rank_weight: float = 10.0
     selection: str = "knob"
+
+    #: Settings that only an ``Edit_`` model's training reads (a baseline's loss has no psi, and it always keeps
+    #: the epoch of lowest validation loss).
+    EDIT_ONLY: ClassVar[tuple[str, ...]] = (
+        "alpha",
+        "request_range",
+        "extra_requests",
+        "knob_weight",
+        "rank_weight",
+        "selection",
+    )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form."""

@@ -187,9 +187,11 @@ def _read_json(path: Path) -> dict[str, Any]:
 PER_RUN_KEYS = ("seed", "split_seed", "budget_minutes")
 
 
-def _differences(saved: dict[str, Any], current: dict[str, Any]) -> str:
-    """``key=saved`` for the shared training settings in which a finished run differs from this invocation's."""
-    keys = [k for k in current if k not in PER_RUN_KEYS and k in saved and saved[k] != current[k]]
+def _differences(saved: dict[str, Any], current: dict[str, Any], conditioned: bool) -> str:
+    """``key=saved`` for the shared training settings in which a finished run differs from this invocation's
+    (for a baseline, only those its training reads)."""
+    ignored = PER_RUN_KEYS if conditioned else PER_RUN_KEYS + TrainConfig.EDIT_ONLY
+    keys = [k for k in current if k not in ignored and k in saved and saved[k] != current[k]]
     return ", ".join(f"{k}={saved[k]}" for k in keys)
 
 
@@ -303,7 +305,7 @@ def run_benchmark(
                     f"{run_dir}: evaluated on other data than these events; use another --out for this data"
                 )
             skipped += 1
-            differs = _differences(evaluation.get("train_config", {}), base_config.to_dict())
+            differs = _differences(evaluation.get("train_config", {}), base_config.to_dict(), spec.conditioned)
             log(f"{prefix}: done before, skipped" + (f" (trained with {differs})" if differs else ""))
             continue
         spec_path = run_dir / "run.json"
