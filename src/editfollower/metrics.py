@@ -206,20 +206,23 @@ def sweep(
     )
 
 
-def knob_shortfall(summary: dict[str, float]) -> float:
-    """How far a sweep's :meth:`Sweep.summary` falls short of :data:`KNOB_AIMS` (0 when every aim is met).
-
-    The sum of three shortfalls on comparable scales: Spearman below its aim, wrong-way fraction above its aim,
-    and the behaved ratio below its aim as a fraction of the aim. A figure that is NaN (no event moved at all)
-    counts as missing its aim by 1.
-    """
+def knob_gaps(summary: dict[str, float]) -> dict[str, float]:
+    """How far each figure of a sweep's :meth:`Sweep.summary` falls short of its :data:`KNOB_AIMS` entry (0 where
+    it is met), on comparable scales: Spearman below its aim, wrong-way fraction above its aim, and the behaved
+    ratio below its aim as a fraction of the aim. A figure that is NaN (no event moved at all) misses by 1."""
 
     def gap(value: float, worse: float) -> float:
         return 1.0 if not np.isfinite(value) else max(0.0, worse)
 
     spearman, wrong, ratio = (summary[k] for k in ("sweep_spearman", "wrong_way_fraction", "behaved_ratio"))
-    return (
-        gap(spearman, KNOB_AIMS["sweep_spearman"] - spearman)
-        + gap(wrong, wrong - KNOB_AIMS["wrong_way_fraction"])
-        + gap(ratio, 1.0 - ratio / KNOB_AIMS["behaved_ratio"])
-    )
+    return {
+        "sweep_spearman": gap(spearman, KNOB_AIMS["sweep_spearman"] - spearman),
+        "wrong_way_fraction": gap(wrong, wrong - KNOB_AIMS["wrong_way_fraction"]),
+        "behaved_ratio": gap(ratio, 1.0 - ratio / KNOB_AIMS["behaved_ratio"]),
+    }
+
+
+def knob_shortfall(summary: dict[str, float]) -> float:
+    """How far a sweep's :meth:`Sweep.summary` falls short of :data:`KNOB_AIMS` (0 when every aim is met): the
+    sum of :func:`knob_gaps`."""
+    return sum(knob_gaps(summary).values())

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from editfollower.files import atomic_write
-from editfollower.metrics import KNOB_AIMS
+from editfollower.metrics import KNOB_AIMS, knob_gaps
 
 #: Architecture order of the rows, and their table names.
 ARCHITECTURES: dict[str, str] = {"idm": "IDM", "lstm": "LSTM", "lstm_idm": "LSTM_IDM", "transformer": "Transformer"}
@@ -395,13 +395,14 @@ def _knob_misses(runs: Sequence[Mapping[str, Any]], metric: str) -> list[str]:
     def mean(key: str) -> float:
         return Cell.of(r.get(key) for r in runs).mean
 
-    spearman, wrong, ratio = mean("sweep_spearman"), mean("wrong_way_fraction"), mean("behaved_ratio")
+    spearman, wrong, ratio = (mean(key) for key in ("sweep_spearman", "wrong_way_fraction", "behaved_ratio"))
+    gaps = knob_gaps({"sweep_spearman": spearman, "wrong_way_fraction": wrong, "behaved_ratio": ratio})
     misses = []
-    if not spearman >= KNOB_AIMS["sweep_spearman"]:  # NaN (nothing moved) misses too
+    if gaps["sweep_spearman"]:
         misses.append(f"Spearman {format_number(spearman)} (aim >= {KNOB_AIMS['sweep_spearman']:g})")
-    if not wrong <= KNOB_AIMS["wrong_way_fraction"]:
+    if gaps["wrong_way_fraction"]:
         misses.append(f"wrong way {100 * wrong:.3g} % (aim <= {100 * KNOB_AIMS['wrong_way_fraction']:g} %)")
-    if not ratio >= KNOB_AIMS["behaved_ratio"]:
+    if gaps["behaved_ratio"]:
         misses.append(f"ratio 1.5x/0.5x {format_number(ratio)} (aim >= {KNOB_AIMS['behaved_ratio']:g})")
     if metric == "headway":  # more discourtesy must mean closer following, at every step of the sweep
         monotone = [r.get("time_gap_monotone") for r in runs]
