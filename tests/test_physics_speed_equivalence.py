@@ -1,7 +1,8 @@
 """The fast paths give the numbers of the plain modules, and the switch turns them off.
 
 Fast paths (:mod:`editfollower.fastpath`): the forward-only inference steps of ``lstm`` and per-step
-``lstm_idm``, which :func:`~editfollower.physics.rollout` runs without gradients. Reference:
+``lstm_idm``, which :func:`~editfollower.physics.rollout` runs without gradients, and the training rollouts of
+per-step ``lstm_idm`` and the ``transformer``, which it runs with them. Reference:
 :func:`~editfollower.physics.reference_rollout` driving the plain models (nn.LSTM, nn.LSTMCell, the IDM). Compared
 in float64 (where only rounding can differ) and in float32 at the default sizes; where the IDM's guards act
 (closing in below the gap floor, stops, the clamps, the speed-ratio cap). The plain closed loop itself,
@@ -17,7 +18,9 @@ import torch
 
 from editfollower import fastpath
 from editfollower.definitions import GAP_FLOOR
-from editfollower.fastpath.lstm import LSTMIDMInference, LSTMInference
+from editfollower.fastpath import lstm_idm as fast_lstm_idm
+from editfollower.fastpath.lstm import LSTMInference
+from editfollower.fastpath.lstm_idm import LSTMIDMInference
 from editfollower.models import ModelConfig, build_model
 from editfollower.models.lstm import LSTMFollower
 from editfollower.physics import ACCEL_LIMIT, MAX_SPEED_RATIO, IDMParams, Rollout, reference_rollout, rollout
@@ -168,6 +171,44 @@ def test_inference_fast_path_equals_reference_float64_where_the_guards_act(name,
         v0 = model.idm_parameters(history, psi).v0
         assert (want.speed[3 * n : 4 * n] > MAX_SPEED_RATIO * v0[3 * n : 4 * n, None]).any()
     _assert_close(_no_grad(model, guard, torch.float64, fast=True), want, rtol=1e-10, atol=1e-10)
+
+
+def _counting_decoder_steps(monkeypatch) -> list:
+    """Record every :class:`~editfollower.fastpath.lstm_idm.DecoderStep` made (the training fast path ran)."""
+    made = []
+    original = fast_lstm_idm.DecoderStep.__init__
+
+    def counted(self, *args):
+        made.append(self)
+        original(self, *args)
+
+    monkeypatch.setattr(fast_lstm_idm.DecoderStep, "__init__", counted)
+    return made
+
+
+@pytest.mark.parametrize("conditioned", [False, True])
+@pytest.mark.parametrize("guarded", [False, True])
+def test_lstm_idm_training_fast_path_equals_reference_float64(conditioned, guarded, windows, monkeypatch):
+    """Per-step ``lstm_idm``'s training rollout (one autograd node, IDM derivatives by autograd through
+    idm_acceleration) gives the plain loop's outputs and every gradient, also where the IDM's guards act;
+    switched off or per event, the plain loop runs."""
+    made = _counting_decoder_steps(monkeypatch)
+    batch = _guard_windows(windows) if guarded else windows
+    model = _lstm_idm(batch, conditioned, per_step=True, low_v0=guarded, dtype=torch.float64, hidden=8)
+    got = _run(model, batch, "rollout", torch.float64)
+    assert len(made) == 1  # the fast path ran
+    want = _run(model, batch, "reference", torch.float64)
+    if guarded:  # the clamps and the stop act inside the loop whose adjoint is hand-written
+        assert (want[0].command.abs() == ACCEL_LIMIT).any() and (want[0].speed == 0).any()
+    _assert_close(got[0], want[0], rtol=1e-12, atol=1e-12)
+    assert got[1].keys() == want[1].keys() and len(want[1]) == len(list(model.parameters()))
+    for key, grad in want[1].items():
+        torch.testing.assert_close(got[1][key], grad, rtol=1e-9, atol=1e-11, msg=key)
+    with fastpath.disabled():
+        _run(model, batch, "rollout", torch.float64)
+    per_event = _lstm_idm(batch, conditioned, per_step=False, low_v0=guarded, dtype=torch.float64, hidden=8)
+    _run(per_event, batch, "rollout", torch.float64)
+    assert len(made) == 1
 
 
 @pytest.mark.parametrize("name", ["lstm", "lstm_idm"])

@@ -16,8 +16,9 @@ Two kinds, each optional per class:
 - ``rollout(model, history, leader_speed, dt, psi)``: a whole training rollout with gradients
   (:class:`~editfollower.physics.Rollout`), or None to decline.
 
-Registered: ``lstm`` and per-step ``lstm_idm`` inference (:mod:`editfollower.fastpath.lstm`); the
-``transformer``'s training rollout (:mod:`editfollower.fastpath.transformer`).
+Registered: ``lstm``'s inference (:mod:`editfollower.fastpath.lstm`); per-step ``lstm_idm``'s training rollout
+and inference (:mod:`editfollower.fastpath.lstm_idm`); the ``transformer``'s training rollout
+(:mod:`editfollower.fastpath.transformer`).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from torch import Tensor
 
 ENV = "EDITFOLLOWER_FAST_PATHS"  # "0" (or "false", "off", "no") turns every fast path off
 #: modules that register the project's fast paths when imported
-BUILTIN = ("editfollower.fastpath.lstm", "editfollower.fastpath.transformer")
+BUILTIN = ("editfollower.fastpath.lstm", "editfollower.fastpath.lstm_idm", "editfollower.fastpath.transformer")
 
 
 class InferenceStep(Protocol):

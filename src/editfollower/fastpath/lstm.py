@@ -1,5 +1,6 @@
-"""Inference fast paths of ``lstm`` and per-step ``lstm_idm``: the decoder step as a forward-only cell in a
-transposed layout (the encoder is the model's own ``begin``).
+"""Inference fast path of ``lstm``: the decoder step as a forward-only cell in a transposed layout (the encoder
+is the model's own ``begin``); :class:`InferenceCell` also serves ``lstm_idm``'s
+(:mod:`editfollower.fastpath.lstm_idm`).
 
 Controllers and evaluation step vehicles one step at a time without gradients, where a step of the plain
 modules is many small calls (``nn.LSTMCell``, the head or the IDM-parameter heads, the concatenations, the
@@ -17,9 +18,8 @@ from torch import Tensor, nn
 
 from editfollower import fastpath
 from editfollower.models.lstm import LSTMFollower
-from editfollower.models.lstm_idm import N_IDM, LSTMIDMFollower
-from editfollower.physics import ACCEL_LIMIT, IDM_BOUNDS, IDMParams, idm_acceleration
-from editfollower.types import N_STATE_FEATURES, Feature
+from editfollower.physics import ACCEL_LIMIT
+from editfollower.types import N_STATE_FEATURES
 
 
 class InferenceCell:
@@ -82,7 +82,7 @@ def cell_weights(cell: nn.LSTMCell) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     return cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh
 
 
-def _psi_input(model: LSTMFollower | LSTMIDMFollower, psi: Tensor | None) -> Tensor | None:
+def _psi_input(model: LSTMFollower, psi: Tensor | None) -> Tensor | None:
     """Standardized psi (B,) of an Edit_ model, or None."""
     return model.standardize_psi(psi) if model.config.conditioned else None
 
@@ -109,62 +109,10 @@ class LSTMInference:
         return t.mul_(ACCEL_LIMIT).squeeze(0)
 
 
-def _bounds(like: Tensor) -> tuple[Tensor, Tensor]:
-    """Lower bounds and widths (6, 1) of :data:`IDM_BOUNDS`, in ``like``'s dtype and device."""
-    lo = like.new_tensor([lo for lo, _ in IDM_BOUNDS.values()])
-    scale = like.new_tensor([hi - lo for lo, hi in IDM_BOUNDS.values()])
-    return lo.unsqueeze(1), scale.unsqueeze(1)
-
-
-class LSTMIDMInference:
-    """:meth:`LSTMIDMFollower.begin` / ``step`` (per step) as an :class:`~editfollower.fastpath.InferenceStep`:
-    the decoder cell, trunk and heads transposed, the IDM :func:`~editfollower.physics.idm_acceleration` itself."""
-
-    def __init__(self, model: LSTMIDMFollower, history: Tensor, psi: Tensor | None) -> None:
-        """history (B, H, 4) raw, psi (B,) raw (None: baseline)."""
-        h, c, _, _ = model.begin(history, psi)  # the model's own encoder
-        self.z = _psi_input(model, psi)  # (B,) or None
-        self.cell = InferenceCell(cell_weights(model.decoder), h, c, self.z)
-        self.mean, self.std = model.state_mean, model.state_std
-        trunk, d = model.trunk[0], h.shape[1]
-        heads = [model.param_head] + ([model.slope_head] if self.z is not None else [])
-        w_x = None  # the trunk sees h and psi, not the state x
-        if self.z is not None:
-            w_x = torch.cat([trunk.weight.new_zeros(d, N_STATE_FEATURES), trunk.weight[:, d:]], dim=1)
-        self.w_trunk = self.cell.stack(trunk.weight[:, :d], w_x, trunk.bias)
-        self.w_head = torch.cat([head.weight for head in heads]).detach()  # (6 or 12, D)
-        self.b_head = torch.cat([head.bias for head in heads]).detach().unsqueeze(1)  # (6 or 12, 1)
-        self.lo, self.scale = _bounds(h)
-        self.features = h.new_empty(d, h.shape[0])
-
-    def forward(self, k: int, observation: Tensor) -> Tensor:
-        """observation (B, 4) raw -> (B,) IDM command [m/s^2] (``k`` is not needed)."""
-        s = self.cell.step(observation, self.mean, self.std)
-        features = torch.mm(self.w_trunk, s, out=self.features).tanh_()  # (D, B)
-        raw = torch.addmm(self.b_head, self.w_head, features)  # (6 or 12, B)
-        if self.z is not None:  # param_head + z slope_head
-            raw = torch.addcmul(raw[:N_IDM], self.z, raw[N_IDM:])
-        params = IDMParams(*raw.sigmoid_().mul_(self.scale).add_(self.lo).unbind(0))  # IDMParams.from_raw
-        gap, v_leader, v_follower = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))
-        return idm_acceleration(gap, v_follower, v_leader, params)
-
-
 def lstm_inference(model: LSTMFollower, history: Tensor, psi: Tensor | None, horizon: int) -> LSTMInference:
     """The registered inference fast path of ``lstm`` (any horizon)."""
     with torch.no_grad():
         return LSTMInference(model, history, psi)
 
 
-def lstm_idm_inference(
-    model: LSTMIDMFollower, history: Tensor, psi: Tensor | None, horizon: int
-) -> LSTMIDMInference | None:
-    """The registered inference fast path of per-step ``lstm_idm``; None (the plain step) per event, whose
-    horizon is the IDM alone."""
-    if model.decoder is None:
-        return None
-    with torch.no_grad():
-        return LSTMIDMInference(model, history, psi)
-
-
 fastpath.register(LSTMFollower, inference=lstm_inference)
-fastpath.register(LSTMIDMFollower, inference=lstm_idm_inference)
