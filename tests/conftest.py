@@ -1,5 +1,5 @@
 """Test setup: a fixed, small torch thread count (the default made small recurrent models up to 20x slower), and
-the one trained model that several modules share."""
+the files and the trained model that several modules share."""
 
 import os
 
@@ -27,3 +27,13 @@ def knob_run(tmp_path_factory):
     config = TrainConfig(epochs=10, batch_size=64, alpha=1.0, patience=100, seed=0)
     train(ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=16), events, out, config, progress=False)
     return out, events, k
+
+
+@pytest.fixture(scope="session")
+def highd_files(tmp_path_factory) -> dict[str, bytes]:
+    """The three files of the simulated highD recording of tests/test_data_highd.py, by name."""
+    from tests.test_data_highd import write_recording
+
+    folder = tmp_path_factory.mktemp("highd")
+    write_recording(folder)
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}

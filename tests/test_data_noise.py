@@ -15,7 +15,6 @@ import pytest
 from editfollower.data import load_events, tfrecord, waymo_protos
 from editfollower.errors import DataError
 from editfollower.types import Event
-from tests.test_data_highd import write_recording
 from tests.test_data_ngsim import Scene, pair
 from tests.test_data_ngsim import write as write_ngsim
 from tests.test_data_waymo import N_FRAMES as WAYMO_FRAMES
@@ -58,14 +57,6 @@ def assert_standstill_stored_as_zero(events: list[Event], pristine: list[Event])
     assert altered.keys() == before.keys()
     for key, values in altered.items():
         assert (values[values != before[key]] == 0.0).all()
-
-
-@pytest.fixture(scope="module")
-def highd_files(tmp_path_factory) -> dict[str, bytes]:
-    """The three files of the simulated highD recording of tests/test_data_highd.py."""
-    folder = tmp_path_factory.mktemp("highd")
-    write_recording(folder)
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,6 @@ from tests.helpers import make_event
 from tests.test_data_follownet import event as follownet_event
 from tests.test_data_follownet import save_objects
 from tests.test_data_highd import CRITERIA as HIGHD_CRITERIA
-from tests.test_data_highd import write_recording
 from tests.test_data_ngsim import Scene, pair
 from tests.test_data_ngsim import write as write_ngsim
 from tests.test_data_openacc import platoon
@@ -237,14 +236,6 @@ def put(case: Path, files: dict[str, bytes]) -> Path:
 def fhwa_bytes() -> bytes:
     """The bundled FHWA pair file."""
     return FHWA_PAIR.read_bytes()
-
-
-@pytest.fixture(scope="module")
-def highd_files(tmp_path_factory) -> dict[str, bytes]:
-    """The three files of the simulated highD recording of tests/test_data_highd.py."""
-    folder = tmp_path_factory.mktemp("highd")
-    write_recording(folder)
-    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
 
 
 @pytest.fixture(scope="module")
