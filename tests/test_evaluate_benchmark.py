@@ -294,8 +294,9 @@ def test_shards_split_the_runs_and_together_fill_the_tables(events, tmp_path):
     out = tmp_path / "bench"
     options = dict(seeds=1, models=["idm", "lstm_idm"], metrics=[], train_config=TINY, progress=False)
     lines: list[str] = []
+    # balanced by expected training time: the dearer LSTM_IDM is the first share
     first = run_benchmark(events, out, shard=(0, 2), log=lines.append, **options, model_options={"hidden": 8})
-    assert first.trained == 1 and [r["run_id"] for r in first.records] == ["seed0/idm"]
+    assert first.trained == 1 and [r["run_id"] for r in first.records] == ["seed0/lstm_idm"]
     assert any("tables hold 1 of 2 runs" in line for line in lines)
     second = run_benchmark(events, out, shard=(1, 2), log=lines.append, **options, model_options={"hidden": 8})
     assert second.trained == 1 and sorted(r["run_id"] for r in second.records) == ["seed0/idm", "seed0/lstm_idm"]
@@ -314,6 +315,19 @@ def test_shards_split_the_runs_and_together_fill_the_tables(events, tmp_path):
         combine_shards(out, [first, dataclasses.replace(second, setup=dataclasses.replace(second.setup, seeds=2))])
 
 
+def test_shards_balance_the_expected_training_time():
+    """The main job's ten runs on two workers: each gets two of the four dear Edit_LSTM_IDMs (a round robin over
+    the plan gave one worker all four); every run once, each share in plan order."""
+    runs = plan_runs(["idm", "lstm_idm"], list(METRICS), seeds=1)
+    shares = benchmark.shard_runs(runs, 2)
+    assert sorted(r.run_id for share in shares for r in share) == sorted(r.run_id for r in runs)
+    for share in shares:
+        assert sum(r.name == "lstm_idm" and r.conditioned for r in share) == 2
+        assert share == [r for r in runs if r in share]
+    assert benchmark.shard_runs(runs, 1) == [runs]
+    assert benchmark.shard_runs(runs[:1], 3) == [runs[:1], [], []]
+
+
 def test_warm_start_waits_for_the_baseline_of_another_shard(events, tmp_path, monkeypatch):
     monkeypatch.setattr(benchmark, "BASELINE_POLL_S", 0.05)
     out = tmp_path / "bench"
@@ -321,16 +335,17 @@ def test_warm_start_waits_for_the_baseline_of_another_shard(events, tmp_path, mo
     lines: list[str] = []
     waited: list[str] = []
     results = {}
-    # the Edit_IDM shard starts first: it must wait until the other shard has trained IDM
+    # the Edit_IDM shard (the dearer run, so the first share) starts first: it must wait until the other has
+    # trained IDM
     edit = threading.Thread(
-        target=lambda: results.update(edit=run_benchmark(events, out, shard=(1, 2), log=waited.append, **options))
+        target=lambda: results.update(edit=run_benchmark(events, out, shard=(0, 2), log=waited.append, **options))
     )
     edit.start()
     while not any("waiting for its baseline" in line for line in waited):
         assert edit.is_alive()
         time.sleep(0.05)
     assert not (out / "runs/seed0/edit_idm_headway/model.pt").exists()
-    base = run_benchmark(events, out, shard=(0, 2), log=lines.append, **options)
+    base = run_benchmark(events, out, shard=(1, 2), log=lines.append, **options)
     edit.join(timeout=120)
     assert not edit.is_alive() and base.trained == 1 and results["edit"].trained == 1
     spec = strict_json((out / "runs/seed0/edit_idm_headway/run.json").read_text())

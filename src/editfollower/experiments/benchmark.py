@@ -190,6 +190,25 @@ def plan_runs(models: Sequence[str], metrics: Sequence[str], seeds: int, first_s
     return runs
 
 
+def shard_runs(runs: Sequence[RunSpec], shards: int) -> list[list[RunSpec]]:
+    """``runs`` split into ``shards`` shares of about equal expected training time, each in plan order.
+
+    Longest first: each run, dearest first by its :data:`EPOCH_SECONDS` prior, goes to the share with the least
+    so far (ties: the lower index). Priors only, not this directory's measurements, so that every process of a
+    sharded benchmark computes the same shares. A round robin over the plan put every dear ``Edit_`` run of the
+    main job on one worker.
+    """
+    fallback = max(EPOCH_SECONDS.values())
+    cost = [EPOCH_SECONDS.get((r.name, r.conditioned), fallback) for r in runs]
+    loads = [0.0] * shards
+    shares: list[list[int]] = [[] for _ in range(shards)]
+    for i in sorted(range(len(runs)), key=lambda i: -cost[i]):  # stable: plan order among equal costs
+        lightest = min(range(shards), key=lambda s: (loads[s], s))
+        shares[lightest].append(i)
+        loads[lightest] += cost[i]
+    return [[runs[i] for i in sorted(share)] for share in shares]
+
+
 def epoch_costs(out: str | Path) -> Callable[[str, bool], float]:
     """``cost(name, conditioned)``: seconds per epoch, measured (mean of the ``seconds`` column of every
     ``log.csv`` under ``out/runs`` of that kind) or, for a kind not yet measured, its prior scaled by the median
@@ -465,9 +484,10 @@ def run_benchmark(
             ``idm_per_step`` goes to ``lstm_idm`` only).
         progress: training progress bars.
         log: where the per-run progress lines go.
-        shard: (I, N): train and evaluate only runs I, I + N, I + 2N ... of the plan, so that N processes (one
-            per core) can share one ``out``; each writes the tables of what is done when it ends, and
-            :func:`combine_shards` (or ``--tables-only``) writes them once all have.
+        shard: (I, N): train and evaluate only the I-th of N shares of the plan (:func:`shard_runs`, balanced by
+            expected training time), so that N processes (one per core) can share one ``out``; each writes the
+            tables of what is done when it ends, and :func:`combine_shards` (or ``--tables-only``) writes them
+            once all have.
         first_seed: the first split seed.
         warm_start: each Edit_ run starts from its same-seed baseline (see the module docstring); a run started
             by an earlier invocation keeps the start its ``run.json`` says.
@@ -480,7 +500,7 @@ def run_benchmark(
     base_config = train_config or TrainConfig()
     options = dict(model_options or {})
     runs = plan_runs(models, metrics, seeds, first_seed)
-    mine = runs if shard is None else runs[shard[0] :: shard[1]]
+    mine = runs if shard is None else shard_runs(runs, shard[1])[shard[0]]
     fingerprint = dataset_fingerprint(events)
     shared = {k: v for k, v in base_config.to_dict().items() if k not in PER_RUN_KEYS}
     setup = Setup(
