@@ -28,10 +28,12 @@ from editfollower.experiments.control_analysis import (
 )
 from editfollower.experiments.control_summary import SUMMARY_COLUMNS, read_control_summary
 from editfollower.experiments.controllability import CSV_COLUMNS, format_summary, run_controllability
+from editfollower.metrics import Sweep, collision_rate, sweep
 from editfollower.models import ModelConfig, build_model
-from editfollower.physics import IDM_DEFAULTS, IDMParams, idm_acceleration
+from editfollower.physics import IDM_DEFAULTS, IDMParams, Rollout, idm_acceleration
 from editfollower.plots import gaussian_kde, scott_bandwidth
 from editfollower.windows import Normalization, make_windows
+from tests.helpers import make_event
 
 FACTORS = (0.5, 0.75, 1.0, 1.25, 1.5)
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -281,3 +283,62 @@ def test_small_helpers():
     assert slugify("Edit_LSTM (jerk) [seed0/run]") == "edit_lstm_jerk_seed0_run"
     assert density_factors(FACTORS) == [0, 2, 4]
     assert density_factors((0.8, 1.2)) == [0, 1]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Comfort and collisions at every factor of the sweep
+
+
+def _hand_made_sweep(rms_jerk: np.ndarray, collisions: np.ndarray) -> Sweep:
+    n, k = rms_jerk.shape
+    factors = np.linspace(0.5, 1.5, k)
+    behaved = np.tile(factors, (n, 1))
+    full = np.ones((n, k))
+    return Sweep(
+        factors=factors,
+        requested=behaved,
+        behaved=behaved,
+        time_gap_mean=2 - behaved,
+        gap_mean=full,
+        speed_mean=full,
+        rms_jerk=rms_jerk,
+        collision_rate=collisions,
+        spearman=np.ones(n),
+        rollouts=(),
+    )
+
+
+def test_sweep_summary_worst_factor_jerk_and_collisions():
+    """Pooled RMS jerk per factor: factor 0.5 sqrt((1 + 9) / 2) = sqrt(5), factor 1.5 sqrt(4) = 2 (NaN events
+    left out): the max is sqrt(5); collisions in one factor only: its rate."""
+    jerk = np.array([[1.0, 2.0], [3.0, np.nan], [np.nan, np.nan]])
+    summary = _hand_made_sweep(jerk, np.array([0.0, 0.25])).summary()
+    assert summary["sweep_rms_jerk_max"] == pytest.approx(math.sqrt(5))
+    assert summary["sweep_collision_rate_max"] == 0.25
+    empty = _hand_made_sweep(np.full((2, 2), np.nan), np.array([np.nan, np.nan])).summary()
+    assert math.isnan(empty["sweep_rms_jerk_max"]) and math.isnan(empty["sweep_collision_rate_max"])
+
+
+class _PsiDriver(torch.nn.Module):
+    """A stand-in model whose rollout is set by psi (N,): gap 1.2 - psi [m] (a collision where psi >= 1.2) and
+    acceleration alternating +-psi (RMS jerk 2 psi / dt)."""
+
+    def forward(self, history, leader_speed, dt, psi):
+        steps = leader_speed.shape[1]
+        sign = torch.tensor([(-1.0) ** t for t in range(steps)], dtype=leader_speed.dtype)
+        acceleration = psi[:, None] * sign
+        gap = (1.2 - psi)[:, None].expand(-1, steps)
+        return Rollout(leader_speed + 0.1 * psi[:, None], gap, acceleration, acceleration)
+
+
+def test_sweep_records_the_collision_rate_and_jerk_of_every_factor():
+    windows = make_windows([make_event(f"test/rec/{i}-9/0", follower=str(i), seed=i) for i in range(4)])
+    base = torch.tensor([0.2, 0.5, 1.0, 0.3], dtype=windows.gap.dtype)
+    s = sweep(_PsiDriver(), windows, base, "speed", factors=(0.5, 1.0, 1.5))
+    # only event 2 at factor 1.5 (psi 1.5 >= 1.2) reaches a gap of 0
+    assert s.collision_rate.shape == (3,) and list(s.collision_rate) == [0.0, 0.0, 0.25]
+    assert list(s.collision_rate) == [collision_rate(r, windows) for r in s.rollouts]
+    summary = s.summary()
+    assert summary["sweep_collision_rate_max"] == 0.25
+    expected = 2 * 1.5 * float(np.sqrt(np.mean(base.double().numpy() ** 2))) / windows.dt
+    assert summary["sweep_rms_jerk_max"] == pytest.approx(expected, rel=1e-5)

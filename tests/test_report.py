@@ -267,7 +267,7 @@ def test_reference_checker_finds_remote_urls() -> None:
 def test_full_report(full_run: Path, tmp_path: Path) -> None:
     when = datetime(2025, 2, 3, 4, 5, 6, tzinfo=timezone.utc)
     result = build_report(full_run, tmp_path / "out" / "report.html", generated_at=when)
-    assert result.sections == ("Dataset summary", "Benchmark tables", "Controllability", "Provenance")
+    assert result.sections == ("Verdict", "Dataset summary", "Benchmark tables", "Controllability", "Provenance")
     assert result.missing == () and result.skipped == ()
     assert result.figures == 1 + len(FIGURES)  # the SVG twins are not embedded
     assert result.markdown_path == tmp_path / "out" / "report.md"
@@ -275,9 +275,12 @@ def test_full_report(full_run: Path, tmp_path: Path) -> None:
     text = result.html_path.read_text()
     assert result.html_bytes == len(text.encode())
     assert "generated at 2025-02-03T04:05:06+00:00" in text
-    for anchor in ("dataset-summary", "benchmark-tables", "controllability", "provenance"):
+    for anchor in ("verdict", "dataset-summary", "benchmark-tables", "controllability", "provenance"):
         assert f'<a href="#{anchor}">' in text and f'<section id="{anchor}">' in text
     assert "Not in this run" not in text
+    # Verdict: first, from the same records (Edit_LSTM's knob works; it has no factor-1 figure, so n/a).
+    assert text.index('<section id="verdict">') < text.index('<section id="dataset-summary">')
+    assert "<li>Edit_LSTM (speed): works</li>" in text and "<li>Edit_LSTM (speed) at factor 1: n/a</li>" in text
     # Dataset: escaped summary text, counts by split x leader type (train: 2 ACC, 1 HV).
     assert "&lt;speed&gt; &amp; &quot;gap&quot;" in text
     assert '<tr><td>train</td><td class="num">2</td><td class="num">1</td><td class="num">3</td></tr>' in text

@@ -1,16 +1,44 @@
 """What "the knob works" means: the aims a controllability sweep must reach, and the one function that judges
-a sweep against them. Training's model selection, the benchmark tables and the report all judge with it.
+a sweep against them. Training's model selection, the benchmark tables and the report all judge with it. Also
+the product aims beyond the knob (cost at factor 1, comfort, collisions) that the report's verdict judges.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
 
 #: The aims of a working knob on a sweep of psi x 0.5 ... 1.5: mean per-event Spearman of factor vs behaved psi
 #: at least, fraction of events moving the wrong way at most, behaved psi ratio 1.5x / 0.5x at least (a perfect
 #: knob gives 3). A headway knob must also shorten the mean time gap, monotonically over the factors.
 KNOB_AIMS = {"sweep_spearman": 0.9, "wrong_way_fraction": 0.05, "behaved_ratio": 1.5}
+#: The sweep figures :func:`knob_gaps` reads (keys of a sweep summary or of a benchmark record).
+KNOB_FIGURES = (*KNOB_AIMS, "time_gap_change_s", "time_gap_monotone")
+
+# Product aims beyond the knob, judged by the report's verdict (means over seeds of the benchmark records).
+#: An Edit_ model's factor-1 (anchor) spacing MSE at most this times its own baseline's [ratio of m^2 to m^2].
+FACTOR_ONE_COST_MAX = 1.1
+#: RMS jerk at most this times the same architecture's baseline RMS jerk, at every factor of the sweep [ratio].
+COMFORT_JERK_RATIO_MAX = 1.5
+#: RMS jerk at most this [m/s^3]: the ISO 15622 average-jerk bound for ACC (there over 1 s; here the RMS).
+COMFORT_RMS_JERK_MAX = 2.5
+#: Collision rate at most this [fraction of events], at the recorded request and at every factor of the sweep.
+COLLISION_RATE_MAX = 0.0
+
+
+def seed_means(runs: Iterable[Mapping[str, Any]]) -> dict[str, float]:
+    """The sweep figures of :data:`KNOB_FIGURES` of one model over its seeds (benchmark records), as
+    :func:`knob_gaps` takes them: the mean of the finite values (NaN where none is), except
+    ``time_gap_monotone``, which is 1 only when every seed's mean time gap moves monotonically."""
+    runs = list(runs)
+    means: dict[str, float] = {}
+    for key in KNOB_FIGURES[:-1]:
+        finite = [float(v) for r in runs if (v := r.get(key)) is not None and math.isfinite(float(v))]
+        means[key] = sum(finite) / len(finite) if finite else math.nan
+    monotone = [r.get("time_gap_monotone") for r in runs]
+    means["time_gap_monotone"] = float(bool(monotone) and all(m is not None and m >= 1 for m in monotone))
+    return means
 
 
 def knob_gaps(summary: Mapping[str, float], metric: str | None = None) -> dict[str, float]:

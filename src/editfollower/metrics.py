@@ -4,7 +4,8 @@ Accuracy (the paper's four): spacing MSE [m^2], speed MSE [(m/s)^2], courtesy MS
 metric correlation (Pearson across events of behaved vs requested psi; computed for baselines too). Safety
 (FollowNet's): collision rate, minimum time-to-collision, time-gap mean and 5th percentile, RMS jerk.
 Controllability of an ``Edit_`` model: scale each event's psi by factors, generate, and measure how the behaved
-psi follows (per-event Spearman, fraction moving the wrong way, ratio 1.5x / 0.5x, time-gap change).
+psi follows (per-event Spearman, fraction moving the wrong way, ratio 1.5x / 0.5x, time-gap change), and the
+comfort and safety of its worst factor (largest pooled RMS jerk, largest collision rate).
 """
 
 from __future__ import annotations
@@ -129,8 +130,9 @@ class Sweep:
     Attributes:
         factors: (K,) psi multipliers. requested: (N, K) requested psi [raw]. behaved: (N, K) behaved psi [raw].
         time_gap_mean: (N, K) mean time gap per event and factor [s]. gap_mean: (N, K) mean gap [m].
-        speed_mean: (N, K) mean speed [m/s]. rms_jerk: (N, K) [m/s^3]. spearman: (N,) per-event Spearman of
-        factor vs behaved psi. rollouts: the K rollouts (for figures).
+        speed_mean: (N, K) mean speed [m/s]. rms_jerk: (N, K) [m/s^3]. collision_rate: (K,) fraction of events
+        whose gap reaches 0 at each factor (:func:`collision_rate`). spearman: (N,) per-event Spearman of factor
+        vs behaved psi. rollouts: the K rollouts (for figures).
     """
 
     factors: np.ndarray
@@ -140,11 +142,23 @@ class Sweep:
     gap_mean: np.ndarray
     speed_mean: np.ndarray
     rms_jerk: np.ndarray
+    collision_rate: np.ndarray
     spearman: np.ndarray
     rollouts: tuple[Rollout, ...]
 
+    def rms_jerk_per_factor(self) -> np.ndarray:
+        """(K,) pooled RMS jerk of each factor [m/s^3]: the root of the mean over events (NaN left out) of the
+        per-event mean square jerk; NaN for a factor without a finite event."""
+        square = self.rms_jerk.astype(np.float64) ** 2
+        finite = np.isfinite(square)
+        count = finite.sum(axis=0)
+        total = np.where(finite, square, 0.0).sum(axis=0)
+        return np.sqrt(np.divide(total, count, out=np.full(total.shape, np.nan), where=count > 0))
+
     def summary(self) -> dict[str, float]:
-        """The controllability figures of docs/design.md ("Controllability")."""
+        """The controllability figures of docs/design.md ("Controllability"), and comfort and safety at the worst
+        factor of the sweep: ``sweep_rms_jerk_max`` (the largest pooled RMS jerk of a factor, [m/s^3]) and
+        ``sweep_collision_rate_max`` (the largest collision rate of a factor); NaN where no factor has one."""
         factors = list(self.factors)
         lo, hi = factors.index(min(factors)), factors.index(max(factors))
         mean_gap_per_factor = np.nanmean(self.time_gap_mean, axis=0)
@@ -158,7 +172,16 @@ class Sweep:
             "time_gap_change_s": float(mean_gap_per_factor[hi] - mean_gap_per_factor[lo]),
             "time_gap_monotone": float(bool((steps <= 0).all() or (steps >= 0).all())),
             "requested_behaved_correlation": pearson(self.requested.ravel(), self.behaved.ravel()),
+            "sweep_rms_jerk_max": _finite_max(self.rms_jerk_per_factor()),
+            "sweep_collision_rate_max": _finite_max(self.collision_rate),
         }
+
+
+def _finite_max(values: np.ndarray) -> float:
+    """The largest finite entry of ``values``, NaN where there is none."""
+    finite = np.asarray(values, np.float64)
+    finite = finite[np.isfinite(finite)]
+    return float(finite.max()) if finite.size else float("nan")
 
 
 def sweep(
@@ -171,13 +194,14 @@ def sweep(
     smooth: int = 1,
 ) -> Sweep:
     """Generate every window at psi = base_psi * factor for each factor and measure the behaviour."""
-    requested, behaved_psi, tg, gm, sm, jerk, rollouts = [], [], [], [], [], [], []
+    requested, behaved_psi, tg, gm, sm, jerk, collisions, rollouts = [], [], [], [], [], [], [], []
     mask = windows.mask
     moving_weight = lambda r: (mask & (r.speed > MIN_SPEED_FOR_TIME_GAP)).double()  # noqa: E731
     for factor in factors:
         psi = base_psi * factor
         r = run(model, windows, psi)
         rollouts.append(r)
+        collisions.append(collision_rate(r, windows))
         requested.append(psi.double().numpy())
         behaved_psi.append(behaved(r, windows, metric, mode, smooth).numpy())
         w = moving_weight(r)
@@ -200,6 +224,7 @@ def sweep(
         gap_mean=stack(gm),
         speed_mean=stack(sm),
         rms_jerk=stack(jerk),
+        collision_rate=np.asarray(collisions, np.float64),
         spearman=spearman_rows(np.asarray(factors), b),
         rollouts=tuple(rollouts),
     )

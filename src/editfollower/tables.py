@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from editfollower.files import atomic_write
-from editfollower.knob import knob_aims_text, knob_misses
+from editfollower.knob import knob_aims_text, knob_misses, seed_means
 
 #: Architecture order of the rows, and their table names.
 ARCHITECTURES: dict[str, str] = {"idm": "IDM", "lstm": "LSTM", "lstm_idm": "LSTM_IDM", "transformer": "Transformer"}
@@ -452,11 +452,7 @@ def safety_table(records: Sequence[Mapping[str, Any]]) -> Table:
 
 def _knob_misses(runs: Sequence[Mapping[str, Any]], metric: str) -> list[str]:
     """The knob aims one Edit_ model misses on its mean over seeds, as text (empty when it meets them all)."""
-    keys = ("sweep_spearman", "wrong_way_fraction", "behaved_ratio", "time_gap_change_s")
-    means = {key: Cell.of(r.get(key) for r in runs).mean for key in keys}
-    monotone = [r.get("time_gap_monotone") for r in runs]
-    means["time_gap_monotone"] = float(all(m is not None and m >= 1 for m in monotone))
-    return knob_misses(means, metric, format_number)
+    return knob_misses(seed_means(runs), metric, format_number)
 
 
 def knob_notes(records: Sequence[Mapping[str, Any]]) -> list[str]:

@@ -29,7 +29,7 @@ What is measured, all on closed-loop rollouts of each event's first window (4 s 
 - ``controllability`` (``Edit_`` only): :func:`editfollower.metrics.sweep` summary around the anchor the model was
   trained with (``base``: the calibrated history psi or the recorded psi) (per-event Spearman of factor vs behaved
   psi, wrong-way fraction, behaved psi ratio 1.5x / 0.5x, time-gap change 0.5x -> 1.5x, whether the mean time gap
-  moves monotonically) plus the per-factor means.
+  moves monotonically, the largest RMS jerk and collision rate of a factor) plus the per-factor means.
 """
 
 from __future__ import annotations
@@ -77,6 +77,8 @@ CONTROL_FIGURES: dict[str, str] = {
     "time_gap_change_s": "Time-gap change 0.5x->1.5x [s]",
     "time_gap_monotone": "Time gap monotone",
     "requested_behaved_correlation": "Requested/behaved correlation",
+    "sweep_rms_jerk_max": "Max RMS jerk over the sweep [m/s^3]",
+    "sweep_collision_rate_max": "Max collision rate over the sweep",
 }
 
 
@@ -292,7 +294,7 @@ def format_evaluation(result: dict[str, Any]) -> str:
         base = "calibrated history psi" if control.get("base") == "history" else "recorded psi"
         lines.append(f"Controllability ({base} x {factors}):")
         for key, label in CONTROL_FIGURES.items():
-            lines.append(f"  {label:<34s}{_fmt(control.get(key)):>12s}")
+            lines.append(f"  {label:<36s}{_fmt(control.get(key)):>12s}")
         lines.append("  behaved psi per factor:  " + "  ".join(_fmt(x) for x in control["behaved_psi_mean"]))
         lines.append("  time gap per factor [s]: " + "  ".join(_fmt(x) for x in control["time_gap_mean_s"]))
     return "\n".join(lines)

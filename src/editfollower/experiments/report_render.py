@@ -98,6 +98,20 @@ def paragraph(lines: Sequence[str]) -> Part:
     )
 
 
+def _code_html(text: str) -> str:
+    """``text`` HTML-escaped, with the spans between backticks as ``<code>``."""
+    pieces = text.split("`")
+    if len(pieces) % 2 == 0:  # an unpaired backtick: no code span
+        return html.escape(text)
+    return "".join(f"<code>{html.escape(p)}</code>" if i % 2 else html.escape(p) for i, p in enumerate(pieces))
+
+
+def bullets(lines: Sequence[str]) -> Part:
+    """A bulleted list, one item per line; text between backticks is code (a path, a command)."""
+    items = "\n".join(f"<li>{_code_html(line.strip())}</li>" for line in lines)
+    return Part(f"<ul>\n{items}\n</ul>", "\n".join(f"- {line.strip()}" for line in lines))
+
+
 def preformatted(text: str) -> Part:
     """Text shown as it is, in a monospaced block (a fence longer than any run of backticks in it)."""
     fence = "```"
