@@ -165,19 +165,26 @@ def test_pipeline_data_stages_write_every_file(tmp_path, capsys):
 def test_the_whole_pipeline_ends_with_a_report(tmp_path, capsys):
     """Every stage of the main command, with tiny models (the real one trains for minutes)."""
     from editfollower import cli
-    from editfollower.pipeline import DEFAULT_BUDGET_MINUTES, run_pipeline
+    from editfollower.pipeline import DEFAULT_BUDGET_MINUTES, MAIN_JOB_SEEDS, run_pipeline
     from editfollower.train import TrainConfig
 
-    assert cli.DEFAULT_PIPELINE_BUDGET == DEFAULT_BUDGET_MINUTES
+    assert (cli.DEFAULT_PIPELINE_BUDGET, cli.DEFAULT_PIPELINE_SEEDS) == (DEFAULT_BUDGET_MINUTES, MAIN_JOB_SEEDS)
     out = tmp_path / "run"
     tiny = TrainConfig(epochs=1, batch_size=64, max_windows=64)
-    files = run_pipeline(out, progress=False, workers=1, train_config=tiny, model_options={"hidden": 8})
+    files = run_pipeline(out, seeds=1, progress=False, workers=1, train_config=tiny, model_options={"hidden": 8})
     printed = capsys.readouterr().out
     assert f"Report: {out / 'report.html'}" in printed
-    assert len(list((out / "benchmark" / "runs" / "seed0").glob("*/evaluation.json"))) == 10
+    runs = out / "benchmark" / "runs" / "seed0"
+    assert sorted(p.parent.name for p in runs.glob("*/evaluation.json")) == [
+        "edit_idm_headway",
+        "edit_lstm_idm_headway",
+        "idm",
+        "lstm_idm",
+    ]
+    assert not json.loads((runs / "lstm_idm" / "run.json").read_text())["model_config"]["idm_per_step"]
     assert (out / "benchmark" / "table_accuracy.md").is_file()
     summary = (out / "controllability" / "summary.csv").read_text().splitlines()
-    assert len(summary) == 1 + 8  # a header and the eight Edit_ models (Edit_IDM and Edit_LSTM_IDM, four metrics)
+    assert len(summary) == 1 + 2  # a header and the two Edit_ models of the headway knob
     html = files["report"].read_text()
     assert html.count("<img") >= 3 and "Spacing MSE" in html and "manifest" not in files
     manifest = json.loads((out / "manifest.json").read_text())

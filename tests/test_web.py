@@ -91,8 +91,8 @@ def test_find_checkpoints_prefers_the_headway_edit_lstm_idm(project: Path, tmp_p
         "seed1/edit_broken",
         "seed0/lstm",
     ]
-    with pytest.raises(EditFollowerError, match=r"editfollower pipeline --out runs/fhwa"):
-        find_checkpoints(None, cwd=tmp_path)
+    # no runs/fhwa: the shipped reference models (tests/test_reference.py), an empty one: how to train
+    assert find_checkpoints(None, cwd=tmp_path)[0].name == "edit_lstm_idm_headway.pt"
     (tmp_path / "runs" / "fhwa").mkdir(parents=True)
     with pytest.raises(EditFollowerError, match=r"no checkpoint \(model.pt\) under .*editfollower pipeline"):
         find_checkpoints(None, cwd=tmp_path)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from editfollower import __version__
+from editfollower import __version__, reference
 from editfollower.errors import DataError, SchemaError
 from editfollower.files import atomic_write
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
@@ -196,12 +196,14 @@ def _check_finite(state: Mapping[str, Any], config: ModelConfig, normalization: 
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
-    """Rebuild the model stored in ``path``.
+    """Rebuild the model stored in ``path`` (or the shipped reference model that ``path`` names, ``"default"``
+    included: :func:`editfollower.reference.resolve`).
 
     Raises:
         DataError: missing, truncated or corrupt file, or weights (or the psi median) holding NaN or infinite
         values; SchemaError: not an editfollower checkpoint, or weights that do not fit the stored config.
     """
+    path = reference.resolve(path)
     payload = read_payload(path)
     try:
         config = ModelConfig(**payload["model_config"])

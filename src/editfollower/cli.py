@@ -31,7 +31,11 @@ from editfollower.cli_commands import (
 )
 from editfollower.errors import EditFollowerError
 
-DEFAULT_PIPELINE_BUDGET = 9.0  # [min] training time of the main command (editfollower.pipeline keeps the same)
+CHECKPOINT_HELP = "a trained checkpoint (model.pt), or a shipped model's name: default (the headway ACC knob)"
+# the main command's defaults, here so that parsing does not import torch (tests/test_cli.py checks that
+# editfollower.pipeline keeps the same)
+DEFAULT_PIPELINE_BUDGET = 9.0  # [min] training time
+DEFAULT_PIPELINE_SEEDS = 3  # grouped split seeds
 
 
 def _add_criteria(parser: argparse.ArgumentParser) -> None:
@@ -154,7 +158,13 @@ def _add_data_verbs(sub: Any) -> None:
 
     p = sub.add_parser("pipeline", help="the main job on the bundled FHWA data")
     p.add_argument("--out", default="runs/fhwa", help="output directory (runs/fhwa)")
-    p.add_argument("--seed", type=int, default=0, help="split seed (0)")
+    p.add_argument("--seed", type=int, default=0, help="first split seed (0)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=DEFAULT_PIPELINE_SEEDS,
+        help=f"split seeds trained, from --seed on ({DEFAULT_PIPELINE_SEEDS})",
+    )
     p.add_argument(
         "--budget-minutes",
         type=float,
@@ -182,7 +192,7 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p.set_defaults(func=cmd_controllability)
 
     p = sub.add_parser("simulate", help="a checkpoint as the ACC behind a lead profile, at several psi")
-    p.add_argument("checkpoint", help="a trained checkpoint (model.pt)")
+    p.add_argument("checkpoint", help=CHECKPOINT_HELP)
     p.add_argument(
         "--lead",
         default="sine",
@@ -202,7 +212,7 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("sumo", help="SUMO in the loop: Follower-driven vehicles vs SUMO's IDM and ACC ([sumo] extra)")
-    p.add_argument("checkpoint", help="a trained checkpoint (model.pt)")
+    p.add_argument("checkpoint", help=CHECKPOINT_HELP)
     p.add_argument("--scenario", default="highway", help="highway (platoon behind a braking leader) or ring (highway)")
     p.add_argument("--psi", help="psi factors of the training median (Edit_ models; default 0.5,1,1.5)")
     p.add_argument("--duration", type=float, help="simulated time [s] (scenario default)")
@@ -214,14 +224,19 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p.set_defaults(func=cmd_sumo)
 
     p = sub.add_parser("serve", help="the interactive ACC tuning page, local only ([web] extra)")
-    p.add_argument("checkpoint", nargs="?", help="a checkpoint or a directory of them (the main command's runs/fhwa)")
+    p.add_argument(
+        "checkpoint",
+        nargs="?",
+        help="a checkpoint, a shipped model's name or a directory of checkpoints (default: the main command's"
+        " runs/fhwa, else the shipped models)",
+    )
     p.add_argument("--port", type=int, default=8050, help="port (8050)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1: this machine only)")
     p.add_argument("--events", help="an event store (.parquet) or 'bundled': its events become scenarios")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("export", help="the one-step policy as ONNX, state in and out ([export] extra)")
-    p.add_argument("checkpoint", help="a trained checkpoint (model.pt)")
+    p.add_argument("checkpoint", help=CHECKPOINT_HELP)
     p.add_argument("-o", "--output", required=True, help="step graph file (.onnx); the begin graph goes beside it")
     p.add_argument("--max-steps", type=int, help="transformer only: KV-cache length in steps (the horizon)")
     p.set_defaults(func=cmd_export)
@@ -248,7 +263,7 @@ def _add_model_verbs(sub: Any) -> None:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a checkpoint: accuracy, safety, leak-free row, controllability")
-    p.add_argument("checkpoint", help="model.pt of a training run")
+    p.add_argument("checkpoint", help=CHECKPOINT_HELP)
     p.add_argument("events", help="event store (.parquet) or 'bundled' (FHWA)")
     p.add_argument("--split", default="test", help="test, val, train or all (test); the checkpoint's split seed")
     p.add_argument("--json", help="also write every figure as JSON here")
@@ -271,7 +286,8 @@ def _add_model_verbs(sub: Any) -> None:
     p.add_argument(
         "--shard",
         metavar="I/N",
-        help="train only every N-th run, starting at run I (0-based), so N processes can share --out",
+        help="train only share I (0-based) of N shares of the runs, balanced by expected training time, so N"
+        " processes can share --out",
     )
     _add_training_flags(p, single=False)
     p.set_defaults(func=cmd_benchmark)

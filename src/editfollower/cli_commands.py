@@ -180,6 +180,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     run_pipeline(
         Path(args.out),
         seed=args.seed,
+        seeds=args.seeds,
         progress=not args.quiet,
         budget_minutes=args.budget_minutes,
         workers=args.workers,
@@ -202,15 +203,15 @@ def _factors(text: str) -> tuple[float, ...]:
 def cmd_controllability(args: argparse.Namespace) -> int:
     """Scale every test event's psi by each factor, generate, measure; numbers and figures into --out."""
     from editfollower.experiments.controllability import format_summary, run_controllability
+    from editfollower.reference import resolve
 
     factors = _factors(args.factors)
-    for checkpoint in args.checkpoint:
-        if not Path(checkpoint).exists():
-            raise EditFollowerError(f"{checkpoint}: no such checkpoint file or directory")
+    checkpoints = [resolve(c) for c in args.checkpoint]  # a shipped model's name ("default") is its file
+    for given, checkpoint in zip(args.checkpoint, checkpoints, strict=True):
+        if not checkpoint.exists():
+            raise EditFollowerError(f"{given}: no such checkpoint file or directory")
     events = _read_store(args.events)
-    result = run_controllability(
-        [Path(c) for c in args.checkpoint], events, Path(args.out), factors=factors, split=args.split
-    )
+    result = run_controllability(checkpoints, events, Path(args.out), factors=factors, split=args.split)
     print(format_summary(result))
     return 0
 

@@ -5,9 +5,10 @@ Stages, each writing into one run directory:
 1. extract the car-following events (``events.parquet``);
 2. label them with every discourtesy metric (``labels.csv``);
 3. summarise the data set (``summary.txt``, ``summary.png``);
-4. train and evaluate IDM and LSTM_IDM, as baselines and as ``Edit_`` models of every psi metric
-   (:data:`MAIN_JOB_MODELS`), on one grouped split, with a short time budget shared out by the benchmark
-   (``benchmark/``: checkpoints, evaluations, the paper's tables); the runs go to one worker process per core;
+4. train and evaluate IDM and LSTM_IDM, as baselines and as ``Edit_`` models of the headway knob
+   (:data:`MAIN_JOB_MODELS`, :data:`MAIN_JOB_METRICS`), on one grouped split, with a short time budget shared
+   out by the benchmark (``benchmark/``: checkpoints, evaluations, the paper's tables); the runs go to one
+   worker process per core;
 5. controllability of every ``Edit_`` model: the psi sweep, its numbers and figures (``controllability/``);
 6. the report: one self-contained HTML file and its Markdown twin (``report.html``, ``report.md``).
 
@@ -33,7 +34,7 @@ from editfollower.bundled import bundled
 from editfollower.data import Criteria, load_events
 from editfollower.data.split import assign_splits
 from editfollower.data.store import read_events, write_events
-from editfollower.discourtesy import METRICS
+from editfollower.errors import EditFollowerError
 from editfollower.experiments.benchmark import BenchmarkResult, combine_shards, plan_runs, run_benchmark
 from editfollower.files import atomic_write
 from editfollower.summary import format_summary, plot_summary, summarize
@@ -43,11 +44,19 @@ from editfollower.train import TrainConfig
 DEFAULT_BUDGET_MINUTES = 9.0
 STAGES = 6
 
-#: What the main job trains: IDM and LSTM_IDM, each as a baseline and as an Edit_ model of every psi metric (ten
-#: runs). Edit_IDM is the reference every Edit_LSTM_IDM is judged against at equal requests; with the budget
-#: on two cores this set trains to its epoch cap, where the whole matrix (twenty runs, the Transformers' epochs
-#: the dearest) cut every Edit_ run after one to three epochs. `editfollower benchmark` trains the full matrix.
+#: What the main job trains: IDM and LSTM_IDM, each as a baseline and as an Edit_ model of the headway knob (four
+#: runs, one IDM parameter set per event for LSTM_IDM). Headway is the knob that behaves like an ACC setting (it
+#: moves the time gap); Edit_IDM is the reference every Edit_LSTM_IDM is judged against at equal requests. On
+#: two cores these train to convergence within the budget; the knobs of the paper's metrics (speed,
+#: acceleration, jerk) and the other architectures are `editfollower benchmark`'s (docs/results.md).
 MAIN_JOB_MODELS: tuple[str, ...] = ("idm", "lstm_idm")
+MAIN_JOB_METRICS: tuple[str, ...] = ("headway",)
+#: LSTM_IDM with one IDM parameter set per event: on the bundled data it beat IDM where the per-step variant lost
+#: to it, kept its headway knob at no cost at factor 1, and drives smoothly (docs/results.md)
+MAIN_JOB_MODEL_OPTIONS: dict[str, Any] = {"idm_per_step": False}
+#: Grouped split seeds: the test split of one seed holds about 11 events, so one seed's figures are noisy and the
+#: report's verdict gives each figure's spread over the seeds.
+MAIN_JOB_SEEDS = 3
 
 
 def default_workers() -> int:
@@ -60,6 +69,7 @@ def _train_shard(
     out: str,
     budget_minutes: float,
     seed: int,
+    seeds: int,
     shard: tuple[int, int],
     train_config: TrainConfig | None = None,
     model_options: dict[str, Any] | None = None,
@@ -73,15 +83,16 @@ def _train_shard(
     return run_benchmark(
         events,
         out,
-        seeds=1,
+        seeds=seeds,
         models=list(MAIN_JOB_MODELS),
+        metrics=list(MAIN_JOB_METRICS),
         budget_minutes=budget_minutes,
         progress=False,
         log=lambda line: print(f"      {tag} {line}", flush=True),
         shard=shard,
         first_seed=seed,
         train_config=train_config,
-        model_options=model_options,
+        model_options={**MAIN_JOB_MODEL_OPTIONS, **(model_options or {})},
     )
 
 
@@ -96,7 +107,7 @@ def _progress_until_done(jobs: list, runs_dir: Path, total: int, poll_s: float =
         pending = set(jobs)
         while pending:
             _, pending = wait(pending, timeout=poll_s)
-            bar.update(len(list(runs_dir.glob("*/evaluation.json"))) - bar.n)
+            bar.update(len(list(runs_dir.glob("seed*/*/evaluation.json"))) - bar.n)
     for job in jobs:
         job.result()
 
@@ -141,6 +152,7 @@ def _called_from_cli() -> bool:
 def run_pipeline(
     out: Path,
     seed: int = 0,
+    seeds: int = MAIN_JOB_SEEDS,
     progress: bool = True,
     budget_minutes: float = DEFAULT_BUDGET_MINUTES,
     workers: int | None = None,
@@ -152,19 +164,23 @@ def run_pipeline(
 
     Args:
         out: run directory (created; an existing one is resumed: finished training runs are kept).
-        seed: grouped split seed (also the weights' seed).
+        seed: the first grouped split seed (also the weights' seed); the label and summary stages use it.
+        seeds: split seeds ``seed`` ... ``seed + seeds - 1`` trained and evaluated.
         progress: progress bars.
         budget_minutes: training wall time [min] for all the runs together.
         workers: training processes (default: one per core, at most two).
         train: False stops after the summary (stages 1-3).
         train_config: a :class:`~editfollower.train.TrainConfig` for every run (default: its defaults).
-        model_options: extra ModelConfig fields for every model (e.g. ``{"hidden": 8}`` for a quick check).
+        model_options: extra ModelConfig fields for every model, over :data:`MAIN_JOB_MODEL_OPTIONS` (e.g.
+            ``{"hidden": 8}`` for a quick check).
     """
     start = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     workers = workers or default_workers()
-    manifest = _Manifest(out, {"seed": seed, "budget_minutes": budget_minutes, "workers": workers})
+    if seeds < 1:
+        raise EditFollowerError(f"--seeds must be at least 1, got {seeds}")
+    manifest = _Manifest(out, {"seed": seed, "seeds": seeds, "budget_minutes": budget_minutes, "workers": workers})
     stages = STAGES if train else 3
     clock = time.perf_counter()
 
@@ -213,7 +229,9 @@ def run_pipeline(
         return files
 
     files.update(
-        _train_and_evaluate(out, files["events"], seed, budget_minutes, workers, stages, train_config, model_options)
+        _train_and_evaluate(
+            out, files["events"], (seed, seeds), budget_minutes, workers, stages, train_config, model_options
+        )
     )
     stage_done("train and evaluate")
 
@@ -221,7 +239,8 @@ def run_pipeline(
     from editfollower.experiments.controllability import run_controllability
 
     print(f"[5/{stages}] controllability: every Edit_ model, psi x 0.5 ... 1.5 on the test events")
-    control = run_controllability([out / "benchmark" / "runs" / f"seed{seed}"], events, out / "controllability")
+    seed_dirs = [out / "benchmark" / "runs" / f"seed{s}" for s in range(seed, seed + seeds)]
+    control = run_controllability(seed_dirs, events, out / "controllability")
     print(format_control(control))
     files["controllability"] = out / "controllability"
     stage_done("controllability")
@@ -239,31 +258,33 @@ def run_pipeline(
 def _train_and_evaluate(
     out: Path,
     events_path: Path,
-    seed: int,
+    seeds: tuple[int, int],
     budget_minutes: float,
     workers: int,
     stages: int,
     train_config: TrainConfig | None = None,
     model_options: dict[str, Any] | None = None,
 ) -> dict[str, Path]:
-    """Stage 4: the benchmark of one seed, its runs split over ``workers`` processes, then its tables."""
+    """Stage 4: the benchmark of split seeds ``seeds`` (first, count), its runs split over ``workers``
+    processes, then its tables."""
     bench = out / "benchmark"
-    n_runs = len(plan_runs(MAIN_JOB_MODELS, METRICS, seeds=1))
+    n_runs = len(plan_runs(MAIN_JOB_MODELS, MAIN_JOB_METRICS, seeds=seeds[1]))
     print(
-        f"[4/{stages}] train and evaluate IDM, LSTM_IDM and their Edit_ models for every psi metric ({n_runs} runs), "
-        f"{budget_minutes:g} min budget, {workers} worker process{'es' if workers > 1 else ''}"
+        f"[4/{stages}] train and evaluate IDM, LSTM_IDM and their Edit_ models of the headway knob on {seeds[1]} split"
+        f" seed{'s' if seeds[1] > 1 else ''} ({n_runs} runs), {budget_minutes:g} min budget, {workers} worker"
+        f" process{'es' if workers > 1 else ''}"
     )
     extra = (train_config, model_options)
     if workers == 1:
-        parts = [_train_shard(str(events_path), str(bench), budget_minutes, seed, (0, 1), *extra)]
+        parts = [_train_shard(str(events_path), str(bench), budget_minutes, *seeds, (0, 1), *extra)]
     else:
         # spawn, not fork: torch's thread pools do not survive a fork
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
             jobs = [
-                pool.submit(_train_shard, str(events_path), str(bench), budget_minutes, seed, (i, workers), *extra)
+                pool.submit(_train_shard, str(events_path), str(bench), budget_minutes, *seeds, (i, workers), *extra)
                 for i in range(workers)
             ]
-            _progress_until_done(jobs, bench / "runs" / f"seed{seed}", total=n_runs)
+            _progress_until_done(jobs, bench / "runs", total=n_runs)
         parts = [job.result() for job in jobs]
     # each worker wrote the tables of what was done when it ended; these hold every run and all workers' counts
     result = combine_shards(bench, parts)

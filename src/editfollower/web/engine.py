@@ -46,6 +46,7 @@ from editfollower.discourtesy import UNITS
 from editfollower.errors import EditFollowerError
 from editfollower.follower import Follower, ObservationError
 from editfollower.metrics import TTC_CAP
+from editfollower.reference import reference_models, resolve
 from editfollower.safety import SafetyConfig
 from editfollower.sim.profiles import LeadProfile, from_event, make_profile
 from editfollower.sim.simulate import SimResult, simulate
@@ -78,7 +79,7 @@ METRIC_HELP: dict[str, str] = {
 def _preference(path: Path) -> tuple[int, int, str]:
     """Sort key: the preferred Edit_LSTM_IDM headway run first, then other Edit_ runs, then baselines; seed0
     before other seeds."""
-    run = path.parent.name.lower()
+    run = (path.parent.name if path.name == "model.pt" else path.stem).lower()  # a run directory or a named file
     kind = 0 if run == PREFERRED_RUN else 1 if run.startswith("edit_") else 2
     seed = 0 if "seed0" in path.parts else 1
     return kind, seed, str(path)
@@ -88,9 +89,10 @@ def find_checkpoints(checkpoint: str | Path | None = None, cwd: str | Path | Non
     """The checkpoints the page offers, preferred first.
 
     Args:
-        checkpoint: a ``.pt`` file (offered alone), a directory (every ``model.pt`` below it, or every ``.pt`` if
-            it holds no ``model.pt``), or None: the run directory of the README's main command, ``runs/fhwa``
-            relative to ``cwd``.
+        checkpoint: a ``.pt`` file (offered alone) or a shipped model's name (:mod:`editfollower.reference`), a
+            directory (every ``model.pt`` below it, or every ``.pt`` if it holds no ``model.pt``), or None: the run
+            directory of the README's main command, ``runs/fhwa`` relative to ``cwd``, or where there is none,
+            the shipped reference models.
         cwd: where a relative ``runs/fhwa`` is looked for (default: the current directory).
 
     Returns:
@@ -103,12 +105,17 @@ def find_checkpoints(checkpoint: str | Path | None = None, cwd: str | Path | Non
     how = "train one with `editfollower pipeline --out runs/fhwa`, or pass a checkpoint: `editfollower serve PATH`"
     if checkpoint is None:
         root = base / DEFAULT_RUN_DIR
+        shipped = [model.path for model in reference_models().values()]
+        if not root.is_dir() and shipped:  # a fresh install: the shipped reference models, the default first
+            return sorted(shipped, key=_preference)
         if not root.is_dir():
             raise EditFollowerError(f"no trained model: {root} does not exist; {how}")
     else:
         root = Path(checkpoint)
         if not root.is_absolute():
             root = base / root
+        if not root.exists():  # a shipped model's name ("default")
+            root = resolve(checkpoint)
         if root.is_file():
             return [root]
         if not root.is_dir():
