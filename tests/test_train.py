@@ -22,9 +22,9 @@ from editfollower.checkpoint import dataset_fingerprint, load_checkpoint, read_p
 from editfollower.distributed import shard
 from editfollower.errors import EditFollowerError
 from editfollower.knob import knob_shortfall
-from editfollower.losses import LossTerms, batch_loss, direction_hinge, masked_mse
+from editfollower.losses import LossTerms, batch_loss, direction_hinge, jerk_excess, masked_mse
 from editfollower.models import MODELS, ModelConfig, build_model
-from editfollower.physics import IDMParams, idm_acceleration, rollout
+from editfollower.physics import IDMParams, Rollout, idm_acceleration, rollout
 from editfollower.train import RUN_FILES, TrainConfig, resolve_device, train
 from editfollower.windows import Normalization, WindowBatch, make_windows
 from tests.ddp_worker import tiny_config, tiny_events, tiny_model
@@ -525,3 +525,36 @@ def test_direction_hinge_is_zero_once_behaviour_moves_the_asked_way_far_enough()
     # margin 0.5: needs +0.5 for +1 (met exactly, exceeded), -1 for -2 (met); wrong way: (0.5 + 1)^2, (1 + 0.5)^2
     expected = torch.tensor([0.0, 0.0, 2.25, 0.0, 2.25, 0.0])
     assert torch.allclose(direction_hinge(moved, turned, 0.5), expected)
+
+
+def test_jerk_excess_is_the_extra_requests_jerk_beyond_the_allowed_ratio_of_their_own_factor_one():
+    """dt 0.1 s; factor-1 rows: a smooth one (jerk 0) and one with mean squared jerk 4; each extra one jerk of
+    10 m/s^3 in three samples: mean square 100/3. Allowed: 1.5^2 x 0 and 1.5^2 x 4 = 9 [m^2/s^6]."""
+    acceleration = torch.tensor(
+        [
+            [0.0, 0.0, 0.0, 0.0],  # factor 1, window 0
+            [0.0, 0.2, 0.0, 0.2],  # factor 1, window 1: jerk +-2 -> 4
+            [0.0, 1.0, 1.0, 1.0],  # extra, window 0: jerk 10, 0, 0 -> 100/3
+            [0.0, 1.0, 1.0, 1.0],  # extra, window 1
+        ]
+    )
+    out = Rollout(speed=acceleration, gap=acceleration, acceleration=acceleration, command=acceleration)
+    mask = torch.ones(4, 4, dtype=torch.bool)
+    assert float(jerk_excess(out, mask, 2, 1, 0.1)) == pytest.approx((100 / 3 + 100 / 3 - 9) / 2, rel=1e-5)
+    calm = Rollout(*(acceleration[[0, 1, 0, 1]] for _ in range(4)))  # extras exactly as jerky as factor 1
+    assert float(jerk_excess(calm, mask, 2, 1, 0.1)) == 0.0
+    masked = mask.clone()
+    masked[2:, 2:] = False  # only the extras' first jerk sample counts: 100 each
+    assert float(jerk_excess(out, masked, 2, 1, 0.1)) == pytest.approx((100 + 91) / 2, rel=1e-5)
+
+
+def test_the_comfort_term_adds_its_weight_times_the_excess_to_the_total(fhwa_windows):
+    config = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8)
+    model = build_model(config, Normalization.fit(fhwa_windows))
+    options = dict(alpha=1.0, extra_requests=2)
+    losses = [
+        batch_loss(model, fhwa_windows, **options, generator=torch.Generator().manual_seed(0), comfort_weight=w)
+        for w in (0.0, 3.0)
+    ]
+    assert losses[1].total > losses[0].total
+    assert losses[1].spacing == losses[0].spacing and losses[1].knob == losses[0].knob

@@ -67,6 +67,11 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
     g.add_argument("--knob-weight", type=float, help=f"weight of the knob term, 0 = paper's recipe [{d.knob_weight:g}]")
     g.add_argument("--rank-weight", type=float, help=f"weight of the knob-direction hinge [{d.rank_weight:g}]")
     g.add_argument(
+        "--comfort-weight",
+        type=float,
+        help=f"weight of the comfort term of the knob's other settings, 0 = off [{d.comfort_weight:g}]",
+    )
+    g.add_argument(
         "--selection",
         choices=SELECTIONS,
         help=f"kept epoch: validation loss x (1 + knob shortfall on a validation sweep), or loss alone [{d.selection}]",

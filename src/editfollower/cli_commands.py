@@ -346,6 +346,7 @@ def train_config_from_args(args: argparse.Namespace, **fixed: Any):
         "extra_requests",
         "knob_weight",
         "rank_weight",
+        "comfort_weight",
         "seed",
         "split_seed",
         "budget_minutes",

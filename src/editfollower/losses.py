@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from editfollower.discourtesy import discourtesy
+from editfollower.knob import COMFORT_JERK_RATIO_MAX
 from editfollower.physics import Rollout
 from editfollower.windows import WindowBatch
 
@@ -62,6 +63,23 @@ def direction_hinge(moved: Tensor, turned: Tensor, margin: float = 0.5) -> Tenso
     """Squared shortfall of ``moved`` (change of behaved psi) below ``margin`` times ``turned`` (change of the
     request), in the request's direction; zero once behaviour moves the right way far enough. (B,) -> (B,)."""
     return torch.relu(margin * turned.abs() - torch.sign(turned) * moved) ** 2
+
+
+def jerk_excess(rollout: Rollout, mask: Tensor, b: int, extra_requests: int, dt: float) -> Tensor:
+    """How far the extra requests' rollouts are jerkier than their own factor-1 rollout allows: per extra
+    rollout, the excess of its mean squared jerk over ``COMFORT_JERK_RATIO_MAX**2`` times that of the factor-1
+    rollout of the same window (held fixed), averaged [m^2/s^6]. Zero while a knob setting drives no more than
+    that much jerkier than the driver's own style.
+
+    Args:
+        rollout: ((1 + extra_requests) B, F) rollouts, the factor-1 copies first. mask: the same rows' valid
+            samples. b: B windows. dt: step [s].
+    """
+    jerk = torch.diff(rollout.acceleration, dim=1) / dt
+    valid = (mask[:, 1:] & mask[:, :-1]).to(jerk.dtype)
+    mean_square = (jerk**2 * valid).sum(1) / valid.sum(1).clamp_min(1.0)  # ((1 + extra) B,)
+    allowed = COMFORT_JERK_RATIO_MAX**2 * mean_square[:b].detach().repeat(extra_requests)
+    return torch.relu(mean_square[b:] - allowed).mean()
 
 
 @dataclass(frozen=True)
@@ -124,6 +142,7 @@ def batch_loss(
     rank_weight: float = 0.0,
     rank_margin: float = 0.5,
     anchor: str = "history",
+    comfort_weight: float = 0.0,
 ) -> LossTerms:
     """Loss of one batch, with training at various psi for a conditioned model (see the module docstring).
 
@@ -148,6 +167,8 @@ def batch_loss(
             (standardized units). The knob term alone lets a model trade a few events that go the wrong way for
             a closer fit elsewhere; the hinge costs nothing once the direction is right.
         anchor: ``history`` (leak-free, the default) or ``recorded`` (the paper's recipe); see :data:`ANCHORS`.
+        comfort_weight: weight of :func:`jerk_excess`, the comfort of the knob's other settings (0: off; it is
+            part of ``total``, not a logged term of its own).
     """
     core = model.module if hasattr(model, "module") else model
     config = core.config
@@ -188,4 +209,6 @@ def batch_loss(
         total = total + knob_weight * extra_requests * knob
     if extra_requests and rank_weight:
         total = total + rank_weight * extra_requests * direction_hinge(moved, turned, rank_margin).mean()
+    if extra_requests and comfort_weight:
+        total = total + comfort_weight * extra_requests * jerk_excess(out, all_mask, b, extra_requests, dt)
     return LossTerms(total, speed, spacing, courtesy, courtesy_extra, safety, knob)

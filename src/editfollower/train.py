@@ -19,7 +19,7 @@ the paper's recipe, factors of the recorded horizon's psi (:mod:`editfollower.lo
 (:class:`~editfollower.windows.PsiCalibration`) is fitted on the training windows with the other statistics.
 
 Selection (``selection="knob"``, the default): an ``Edit_`` model keeps the epoch with the lowest validation loss
-times ``1 + shortfall``, where the shortfall (:func:`~editfollower.knob.knob_shortfall`) says how far a
+times ``1 + SHORTFALL_WEIGHT * shortfall``, where the shortfall (:func:`~editfollower.knob.knob_shortfall`) says how far a
 controllability sweep of the validation windows around the config's anchor (every 1 s stride, not only each
 event's first window: a 9-event sweep flips with one event) misses the knob aims. The validation loss alone
 (``selection="loss"``, and always for baselines) is dominated by spacing and keeps early, half-controllable
@@ -130,6 +130,9 @@ class TrainConfig:
         warm_start: path of a trained baseline's ``model.pt`` (same architecture, events and training windows) an
         ``Edit_`` model starts from (:func:`~editfollower.warm_start.warm_start`: the baseline at every request);
         None: a fresh initialisation. A config, not an argument of :func:`train`, because it decides the numbers.
+        comfort_weight: weight of the knob settings' comfort term (:func:`~editfollower.losses.jerk_excess`:
+        an extra request's rollout at most ``knob.COMFORT_JERK_RATIO_MAX`` times as jerky as its factor-1
+        rollout; 0 = off).
     """
 
     epochs: int = 30
@@ -156,6 +159,7 @@ class TrainConfig:
     selection: str = "knob"
     anchor: str = "history"
     warm_start: str | None = None
+    comfort_weight: float = 0.0
 
     #: Settings that only an ``Edit_`` model's training reads (a baseline's loss has no psi, and it always keeps
     #: the epoch of lowest validation loss).
@@ -168,6 +172,7 @@ class TrainConfig:
         "selection",
         "anchor",
         "warm_start",
+        "comfort_weight",
     )
 
     def to_dict(self) -> dict[str, Any]:
@@ -183,6 +188,7 @@ class TrainConfig:
         data = dict(data)
         data.setdefault("anchor", "recorded")
         data.setdefault("warm_start", None)
+        data.setdefault("comfort_weight", 0.0)  # a dict from before the comfort term trained without it
         if "request_range" in data:
             data["request_range"] = tuple(data["request_range"])
         return cls(**data)
@@ -321,6 +327,7 @@ def training_loss(
         knob_weight=config.knob_weight,
         rank_weight=config.rank_weight,
         anchor=config.anchor,
+        comfort_weight=config.comfort_weight,
     )
 
 
@@ -429,10 +436,15 @@ def validation_knob(model: CarFollowingModel, windows: WindowBatch, config: Trai
     }
 
 
+#: How much a knob shortfall weighs against the validation loss in :func:`selection_score`.
+SHORTFALL_WEIGHT = 10.0
+
+
 def selection_score(val_loss: float, shortfall: float) -> float:
-    """What the kept epoch minimises: the validation loss times ``1 + shortfall`` (a knob missing its aims by 0.3
-    costs as much as 30 % more loss; 0 for baselines and ``selection="loss"``, which leaves the loss alone)."""
-    return val_loss * (1.0 + shortfall)
+    """What the kept epoch minimises: the validation loss times ``1 + SHORTFALL_WEIGHT * shortfall`` (a knob
+    missing its aims by 0.03 costs as much as 30 % more loss; the shortfall is 0 for baselines and
+    ``selection="loss"``, which leaves the loss alone)."""
+    return val_loss * (1.0 + SHORTFALL_WEIGHT * shortfall)
 
 
 def _stop_reason(state: TrainState, config: TrainConfig) -> str | None:
