@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from editfollower.experiments.records import Results, write_results
-from editfollower.experiments.report import build_report, verdict
+from editfollower.experiments.report import build_report
+from editfollower.experiments.verdict import verdict
 from editfollower.knob import FACTOR_ONE_COST_MAX
 
 #: Sweep figures of a knob that meets every aim (headway included).

@@ -19,8 +19,8 @@ the paper's recipe, factors of the recorded horizon's psi (:mod:`editfollower.lo
 (:class:`~editfollower.windows.PsiCalibration`) is fitted on the training windows with the other statistics.
 
 Selection (``selection="knob"``, the default): an ``Edit_`` model keeps the epoch with the lowest validation loss
-times ``1 + SHORTFALL_WEIGHT * shortfall``, where the shortfall (:func:`~editfollower.knob.knob_shortfall`) says how far a
-controllability sweep of the validation windows around the config's anchor (every 1 s stride, not only each
+times ``1 + SHORTFALL_WEIGHT * shortfall``, where the shortfall (:func:`~editfollower.knob.knob_shortfall`) says how
+far a controllability sweep of the validation windows around the config's anchor (every 1 s stride, not only each
 event's first window: a 9-event sweep flips with one event) misses the knob aims. The validation loss alone
 (``selection="loss"``, and always for baselines) is dominated by spacing and keeps early, half-controllable
 epochs; the shortfall inflates the loss rather than ranking first, so that a lucky early epoch that meets the
