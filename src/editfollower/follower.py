@@ -247,7 +247,8 @@ class Follower:
         """A follower from a checkpoint file (or a loaded :class:`~editfollower.checkpoint.Checkpoint`).
 
         Args:
-            checkpoint: path of a ``.pt`` checkpoint, or a loaded one.
+            checkpoint: path of a ``.pt`` checkpoint, a loaded one, or the name of a shipped reference model
+                (:mod:`editfollower.reference`): ``"default"`` is the headway knob.
             safety: the safety filter's numbers; None switches the filter off (the command is then only bounded
                 by the physics' +-ACCEL_LIMIT).
             refresh_s: re-begin the model from its rolling history every ``refresh_s`` seconds; ``math.inf``
