@@ -38,11 +38,13 @@ class ReferenceModel:
     figures: dict[str, Any]
 
 
+def _index() -> dict[str, Any]:
+    """``models.json`` (empty where the package holds no models)."""
+    return json.loads(INDEX.read_text()) if INDEX.is_file() else {"default": None, "models": {}}
+
+
 def reference_models() -> dict[str, ReferenceModel]:
     """The shipped models by name (empty where the package holds none)."""
-    if not INDEX.is_file():
-        return {}
-    index = json.loads(INDEX.read_text())
     return {
         name: ReferenceModel(
             name=name,
@@ -52,15 +54,13 @@ def reference_models() -> dict[str, ReferenceModel]:
             fingerprint=entry["data_fingerprint"],
             figures=entry.get("figures", {}),
         )
-        for name, entry in index["models"].items()
+        for name, entry in _index()["models"].items()
     }
 
 
 def default_name() -> str | None:
     """The name ``"default"`` stands for (None where no model is shipped)."""
-    if not INDEX.is_file():
-        return None
-    return json.loads(INDEX.read_text())["default"]
+    return _index()["default"]
 
 
 def resolve(checkpoint: str | Path) -> Path:

@@ -99,7 +99,7 @@ RUN_FILES = ("model.pt", "last.pt", "log.csv")
 #: How the kept checkpoint is chosen (see the module docstring).
 SELECTIONS = ("knob", "loss")
 #: The validation sweep's figures in the per-epoch log (NaN where no sweep runs).
-KNOB_FIGURES = ("sweep_spearman", "wrong_way", "behaved_ratio", "knob_shortfall")
+VALIDATION_KNOB_FIGURES = ("sweep_spearman", "wrong_way", "behaved_ratio", "knob_shortfall")
 
 
 @dataclass(frozen=True)
@@ -527,7 +527,7 @@ def _epoch_means(
         + [steps]
         + [val_sums[k] for k in TERMS]
         + [val_count]
-        + [knob[k] if rank == 0 else 0.0 for k in KNOB_FIGURES]
+        + [knob[k] if rank == 0 else 0.0 for k in VALIDATION_KNOB_FIGURES]
         + [seconds if rank == 0 else 0.0],
         world,
         device,
@@ -535,7 +535,7 @@ def _epoch_means(
     n = len(TERMS)
     train_mean = {k: agreed[j] / max(agreed[n], 1.0) for j, k in enumerate(TERMS)}
     val = {k: agreed[n + 1 + j] / max(agreed[2 * n + 1], 1.0) for j, k in enumerate(TERMS)}
-    knob = dict(zip(KNOB_FIGURES, agreed[2 * n + 2 : 2 * n + 2 + len(KNOB_FIGURES)], strict=True))
+    knob = dict(zip(VALIDATION_KNOB_FIGURES, agreed[2 * n + 2 : 2 * n + 2 + len(VALIDATION_KNOB_FIGURES)], strict=True))
     return train_mean, val, knob, agreed[-1]
 
 
@@ -632,7 +632,7 @@ def _record_epoch(
         "epoch": epoch + 1,
         **{f"train_{k}": train_mean[k] for k in TERMS},
         **{f"val_{k}": val[k] for k in ("total", "speed", "spacing", "courtesy", "courtesy_extra", "knob")},
-        **{f"val_{k}": knob[k] for k in KNOB_FIGURES},
+        **{f"val_{k}": knob[k] for k in VALIDATION_KNOB_FIGURES},
         "seconds": seconds,
         "best": int(improved),
     }
@@ -712,7 +712,7 @@ def train(
             model, train_windows, optimizer, config, epoch, (rank, world, device), title, progress, on_step
         )
         val_sums, val_count = _loss_sums(core, val_share, config)
-        knob = dict.fromkeys(KNOB_FIGURES, math.nan)
+        knob = dict.fromkeys(VALIDATION_KNOB_FIGURES, math.nan)
         if check_knob and rank == 0:  # every strided validation window at once; rank 0's figures decide for all
             knob = validation_knob(core, sweep_windows, config)
         train_mean, val, knob, seconds = _epoch_means(

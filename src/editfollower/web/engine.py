@@ -114,8 +114,9 @@ def find_checkpoints(checkpoint: str | Path | None = None, cwd: str | Path | Non
         root = Path(checkpoint)
         if not root.is_absolute():
             root = base / root
-        if not root.exists():  # a shipped model's name ("default")
-            root = resolve(checkpoint)
+        shipped = resolve(checkpoint)
+        if not root.exists() and shipped != Path(checkpoint):  # a shipped model's name ("default")
+            root = shipped
         if root.is_file():
             return [root]
         if not root.is_dir():
