@@ -173,16 +173,16 @@ def test_inference_fast_path_equals_reference_float64_where_the_guards_act(name,
     _assert_close(_no_grad(model, guard, torch.float64, fast=True), want, rtol=1e-10, atol=1e-10)
 
 
-def _counting_decoder_steps(monkeypatch) -> list:
-    """Record every :class:`~editfollower.fastpath.lstm_idm.DecoderStep` made (the training fast path ran)."""
+def _count_made(monkeypatch, cls: type) -> list:
+    """Record every instance of ``cls`` made from now on (a fast path's object: the fast path ran)."""
     made = []
-    original = fast_lstm_idm.DecoderStep.__init__
+    original = cls.__init__
 
     def counted(self, *args):
         made.append(self)
         original(self, *args)
 
-    monkeypatch.setattr(fast_lstm_idm.DecoderStep, "__init__", counted)
+    monkeypatch.setattr(cls, "__init__", counted)
     return made
 
 
@@ -192,7 +192,7 @@ def test_lstm_idm_training_fast_path_equals_reference_float64(conditioned, guard
     """Per-step ``lstm_idm``'s training rollout (one autograd node, IDM derivatives by autograd through
     idm_acceleration) gives the plain loop's outputs and every gradient, also where the IDM's guards act;
     switched off or per event, the plain loop runs."""
-    made = _counting_decoder_steps(monkeypatch)
+    made = _count_made(monkeypatch, fast_lstm_idm.DecoderStep)
     batch = _guard_windows(windows) if guarded else windows
     model = _lstm_idm(batch, conditioned, per_step=True, low_v0=guarded, dtype=torch.float64, hidden=8)
     got = _run(model, batch, "rollout", torch.float64)
@@ -290,14 +290,7 @@ def test_transformer_training_cache_equals_the_plain_cache_float64(conditioned, 
     from editfollower.fastpath import transformer as fast_transformer
 
     model = _model("transformer", conditioned, windows, torch.float64, hidden=8, heads=2)
-    caches = []
-    original = fast_transformer.TrainingCache.__init__
-
-    def counted(self, *args):
-        caches.append(self)
-        original(self, *args)
-
-    monkeypatch.setattr(fast_transformer.TrainingCache, "__init__", counted)
+    caches = _count_made(monkeypatch, fast_transformer.TrainingCache)
     got = _run(model, windows, "rollout", torch.float64)
     assert len(caches) == model.config.decoder_layers  # the fast path ran
     want = _run(model, windows, "reference", torch.float64)
