@@ -39,6 +39,7 @@ def test_criteria_options_reach_the_loader(tmp_path):
         (["extract", "fhwa", "bundled", "-o", "out.parquet", "--option", "x=1"], "unknown option 'x'"),
         (["extract", "fhwa", "bundled", "-o", "out.parquet", "--min-duration", "-1"], "min_duration"),
         (["info", "missing.parquet"], "missing.parquet: no such event store"),
+        (["train", "bundled", "--model", "lstm", "--courtesy", "none", "--cah", "--out", "r"], "--cah applies to"),
     ],
 )
 def test_errors_are_one_line_with_status_2(argv, message, tmp_path, monkeypatch, capsys):

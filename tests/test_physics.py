@@ -7,10 +7,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from editfollower.models.base import ModelConfig
 from editfollower.physics import (
     ACCEL_LIMIT,
+    COOLNESS,
     IDM_BOUNDS,
     IDMParams,
+    cah_acceleration,
     idm_acceleration,
     rollout,
     spacing_update,
@@ -62,8 +65,52 @@ def test_idm_is_finite_for_any_finite_input(gap, v, v_leader, raw):
     p = IDMParams.from_raw(torch.tensor(raw, dtype=torch.float64))
     for value, (lo, hi) in zip(p.as_dict().values(), IDM_BOUNDS.values(), strict=True):
         assert lo <= value.item() <= hi
-    out = idm_acceleration(t(gap), t(v), t(v_leader), p)
-    assert math.isfinite(out.item()) and abs(out.item()) <= ACCEL_LIMIT
+    for coolness in (0.0, COOLNESS):
+        out = idm_acceleration(t(gap), t(v), t(v_leader), p, coolness)
+        assert math.isfinite(out.item()) and abs(out.item()) <= ACCEL_LIMIT
+
+
+def test_acc_model_eases_off_where_the_gap_is_short_but_harmless():
+    # 15 m at 25 m/s behind a leader 1 m/s faster: IDM (s* = 29.3 m) brakes at 3.3 m/s^2; nothing closes in, so
+    # the CAH asks for no braking and the ACC model eases off at about b (1.5 m/s^2)
+    plain = idm_acceleration(t(15.0), t(25.0), t(26.0), params()).item()
+    acc = idm_acceleration(t(15.0), t(25.0), t(26.0), params(), COOLNESS).item()
+    assert cah_acceleration(t(15.0), t(25.0), t(26.0)).item() == 0.0
+    assert plain == pytest.approx(1 - (25 / 30) ** 4 - ((2 + 37.5 - 25 / (2 * math.sqrt(1.5))) / 15) ** 2)
+    assert plain < -3.0
+    expected = (1 - COOLNESS) * plain + COOLNESS * 1.5 * math.tanh(plain / 1.5)
+    assert acc == pytest.approx(expected, rel=1e-12)
+    assert -1.55 < acc < -1.4
+
+
+def test_acc_model_brakes_at_least_as_the_cah_needs_when_closing_in():
+    # 10 m/s faster than the leader at 25 m: the CAH needs 2 m/s^2; IDM brakes harder and the blend stays harder
+    closing = idm_acceleration(t(25.0), t(20.0), t(10.0), params(), COOLNESS).item()
+    assert cah_acceleration(t(25.0), t(20.0), t(10.0)).item() == pytest.approx(-2.0)
+    assert closing < -2.0
+    # where IDM brakes less than the CAH deceleration (or accelerates), the ACC model is IDM
+    for gap, v, v_leader in ((200.0, 20.0, 20.0), (60.0, 20.0, 19.0)):
+        plain = idm_acceleration(t(gap), t(v), t(v_leader), params()).item()
+        assert plain >= cah_acceleration(t(gap), t(v), t(v_leader)).item()
+        assert idm_acceleration(t(gap), t(v), t(v_leader), params(), COOLNESS).item() == plain
+
+
+def test_acc_model_is_smooth_where_the_blend_starts():
+    # value and slope meet IDM's where a_idm = a_cah: the acceleration along the gap has no kink
+    gap = torch.linspace(20.0, 80.0, 20001, dtype=torch.float64)
+    acc = idm_acceleration(gap, t(20.0), t(17.0), params(), COOLNESS)
+    gap_at = torch.nonzero(idm_acceleration(gap, t(20.0), t(17.0), params()) >= cah_acceleration(gap, t(20.0), t(17.0)))
+    assert 0 < gap_at[0].item() < len(gap) - 1  # the switch lies inside the range
+    slope = torch.diff(acc) / torch.diff(gap)
+    assert torch.diff(slope).abs().max().item() < 1e-3
+
+
+def test_the_acc_model_is_an_option_and_plain_idm_the_default():
+    saved = ModelConfig("idm").to_dict()
+    assert ModelConfig("idm").coolness == 0.0
+    del saved["cah"]  # a checkpoint from before the option drove the plain IDM and still does
+    assert ModelConfig(**saved).coolness == 0.0
+    assert ModelConfig(**ModelConfig("lstm_idm", cah=True).to_dict()).coolness == COOLNESS
 
 
 def test_raw_round_trip():

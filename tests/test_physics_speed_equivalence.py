@@ -188,13 +188,14 @@ def _count_made(monkeypatch, cls: type) -> list:
 
 @pytest.mark.parametrize("conditioned", [False, True])
 @pytest.mark.parametrize("guarded", [False, True])
-def test_lstm_idm_training_fast_path_equals_reference_float64(conditioned, guarded, windows, monkeypatch):
+@pytest.mark.parametrize("cah", [False, True])
+def test_lstm_idm_training_fast_path_equals_reference_float64(conditioned, guarded, cah, windows, monkeypatch):
     """Per-step ``lstm_idm``'s training rollout (one autograd node, IDM derivatives by autograd through
-    idm_acceleration) gives the plain loop's outputs and every gradient, also where the IDM's guards act;
-    switched off or per event, the plain loop runs."""
+    idm_acceleration) gives the plain loop's outputs and every gradient, also where the IDM's guards act and
+    with the ACC model (``cah``); switched off or per event, the plain loop runs."""
     made = _count_made(monkeypatch, fast_lstm_idm.DecoderStep)
     batch = _guard_windows(windows) if guarded else windows
-    model = _lstm_idm(batch, conditioned, per_step=True, low_v0=guarded, dtype=torch.float64, hidden=8)
+    model = _lstm_idm(batch, conditioned, per_step=True, low_v0=guarded, dtype=torch.float64, hidden=8, cah=cah)
     got = _run(model, batch, "rollout", torch.float64)
     assert len(made) == 1  # the fast path ran
     want = _run(model, batch, "reference", torch.float64)

@@ -98,6 +98,11 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
     g.add_argument(
         "--per-event", action="store_true", help="lstm_idm: one IDM parameter set per event (default: per step)"
     )
+    g.add_argument(
+        "--cah",
+        action="store_true",
+        help="idm, lstm_idm: drive the ACC model (IDM with the constant-acceleration heuristic), not the plain IDM",
+    )
     g.add_argument("--threads", type=int, help="torch CPU threads [torch's default]")
     g.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 

@@ -378,7 +378,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.per_event and args.model != "lstm_idm":
         raise EditFollowerError("--per-event applies to --model lstm_idm only")
     _set_threads(args.threads)
-    options: dict[str, Any] = {"idm_per_step": not args.per_event}
+    if args.cah and args.model not in ("idm", "lstm_idm"):
+        raise EditFollowerError("--cah applies to --model idm and lstm_idm only")
+    options: dict[str, Any] = {"idm_per_step": not args.per_event, "cah": args.cah}
     if args.hidden is not None:
         options["hidden"] = args.hidden
     conditioned = courtesy != "none"
@@ -440,6 +442,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         options["hidden"] = args.hidden
     if args.per_event:
         options["idm_per_step"] = False
+    if args.cah:
+        options["cah"] = True
     config = train_config_from_args(args, budget_minutes=None)
     shard = _shard(args.shard) if args.shard else None
     events = _read_store(args.events)

@@ -1,7 +1,8 @@
 """Longitudinal physics, written once and shared by training, evaluation and simulation (pure torch, batched).
 
 - :func:`spacing_update`: the paper's trapezoid gap update (eq. 2).
-- :func:`idm_acceleration`: the Intelligent Driver Model with guards so that no finite input gives NaN.
+- :func:`idm_acceleration`: the Intelligent Driver Model with guards so that no finite input gives NaN, and
+  optionally its constant-acceleration heuristic (the ACC model of Kesting, Treiber and Helbing, 2010).
 - :func:`advance`: one closed-loop step (bounded command, speed >= 0, trapezoid gap); every closed loop uses it.
 - :func:`rollout`: the closed loop that drives every model through the horizon. At each step the policy sees
   the simulated gap and speed of its own follower (never the recorded follower) and the recorded leader, and
@@ -25,6 +26,10 @@ from editfollower.definitions import GAP_FLOOR
 
 ACCEL_LIMIT = 8.0  # [m/s^2] |acceleration| bound applied to every policy's command
 MAX_SPEED_RATIO = 2.0  # v / v0 cap inside IDM: (v / v0)^delta with delta up to 10 stays finite
+#: [-] weight of the constant-acceleration heuristic in the ACC model (Kesting, Treiber and Helbing 2010's value):
+#: 0 is the plain IDM; near 1, a gap below the desired one that the leader's speed makes harmless (a cut-in, a
+#: longer time gap just set) is opened by easing off at about ``b`` instead of by IDM's hard braking.
+COOLNESS = 0.99
 
 #: Physical bounds of the IDM parameters (docs/design.md), used to squash learned parameters.
 IDM_BOUNDS: dict[str, tuple[float, float]] = {
@@ -78,22 +83,43 @@ class IDMParams:
 IDM_DEFAULTS: dict[str, float] = {"v0": 33.0, "T": 1.5, "a": 1.0, "b": 1.5, "delta": 4.0, "s0": 2.0}
 
 
-def idm_acceleration(gap: Tensor, v_follower: Tensor, v_leader: Tensor, p: IDMParams) -> Tensor:
+def idm_acceleration(gap: Tensor, v_follower: Tensor, v_leader: Tensor, p: IDMParams, coolness: float = 0.0) -> Tensor:
     """IDM acceleration [m/s^2] of followers at ``gap`` [m], speed ``v_follower`` and leader speed ``v_leader``
-    [m/s].
+    [m/s]; with ``coolness`` > 0 (:data:`COOLNESS`), the ACC model's blend with the constant-acceleration
+    heuristic (CAH).
 
-    ``a * (1 - (v / v0)^delta - (s* / s)^2)`` with ``s* = s0 + max(0, v T + v (v - v_leader) / (2 sqrt(a b)))``.
-    Guards: speeds below 0 count as 0, the gap is floored at :data:`~editfollower.definitions.GAP_FLOOR` before
-    the division, ``v / v0`` is capped at :data:`MAX_SPEED_RATIO`, and the result is bounded by
-    :data:`ACCEL_LIMIT`, so every finite input gives a finite output. All arguments broadcast; the result has
-    their broadcast shape.
+    IDM: ``a * (1 - (v / v0)^delta - (s* / s)^2)`` with ``s* = s0 + max(0, v T + v (v - v_leader) / (2 sqrt(a
+    b)))``. ACC model: where IDM brakes harder than the CAH deceleration ``a_cah`` (:func:`cah_acceleration`),
+    ``(1 - c) a_idm + c (a_cah + b tanh((a_idm - a_cah) / b))``; elsewhere IDM. The blend meets IDM with equal
+    value and slope where ``a_idm = a_cah``. Guards: speeds below 0 count as 0, the gap is floored at
+    :data:`~editfollower.definitions.GAP_FLOOR` before every division, ``v / v0`` is capped at
+    :data:`MAX_SPEED_RATIO`, and the result is bounded by :data:`ACCEL_LIMIT`, so every finite input gives a
+    finite output. All arguments broadcast; the result has their broadcast shape.
     """
     v = v_follower.clamp_min(0.0)
     approach = v - v_leader.clamp_min(0.0)
     s_star = p.s0 + torch.relu(v * p.T + v * approach / (2.0 * torch.sqrt(p.a * p.b)))
     free = (v / p.v0).clamp(max=MAX_SPEED_RATIO) ** p.delta
     interaction = (s_star / gap.clamp_min(GAP_FLOOR)) ** 2
-    return (p.a * (1.0 - free - interaction)).clamp(-ACCEL_LIMIT, ACCEL_LIMIT)
+    a_idm = p.a * (1.0 - free - interaction)
+    if coolness > 0.0:
+        a_cah = cah_acceleration(gap, v_follower, v_leader)
+        blend = (1.0 - coolness) * a_idm + coolness * (a_cah + p.b * torch.tanh((a_idm - a_cah) / p.b))
+        a_idm = torch.where(a_idm >= a_cah, a_idm, blend)
+    return a_idm.clamp(-ACCEL_LIMIT, ACCEL_LIMIT)
+
+
+def cah_acceleration(gap: Tensor, v_follower: Tensor, v_leader: Tensor) -> Tensor:
+    """The constant-acceleration heuristic [m/s^2] (<= 0): the deceleration that just avoids a collision if the
+    leader keeps its speed, ``-max(0, v - v_leader)^2 / (2 s)``. Kesting et al. let the leader's own
+    acceleration enter; an observation here holds the leader's speed only, so it is taken as 0.
+
+    Args:
+        gap: [m], floored at :data:`~editfollower.definitions.GAP_FLOOR`. v_follower, v_leader: [m/s], below 0
+            counting as 0. All broadcast.
+    """
+    closing = torch.relu(v_follower.clamp_min(0.0) - v_leader.clamp_min(0.0))
+    return -(closing**2) / (2.0 * gap.clamp_min(GAP_FLOOR))
 
 
 def spacing_update(gap: Tensor, dv: Tensor, dv_next: Tensor, dt: float) -> Tensor:

@@ -52,8 +52,12 @@ STAGES = 6
 MAIN_JOB_MODELS: tuple[str, ...] = ("idm", "lstm_idm")
 MAIN_JOB_METRICS: tuple[str, ...] = ("headway",)
 #: LSTM_IDM with one IDM parameter set per event: on the bundled data it beat IDM where the per-step variant lost
-#: to it, kept its headway knob at no cost at factor 1, and drives smoothly (docs/results.md)
-MAIN_JOB_MODEL_OPTIONS: dict[str, Any] = {"idm_per_step": False}
+#: to it and kept its headway knob at no cost at factor 1. Every IDM-driven model drives the ACC model (``cah``):
+#: with the plain IDM a longer time gap started with braking at the 8 m/s^2 bound (docs/results.md).
+MAIN_JOB_MODEL_OPTIONS: dict[str, Any] = {"idm_per_step": False, "cah": True}
+#: Training settings of the main job besides TrainConfig's defaults: the knob settings' comfort term on, which
+#: with the ACC model keeps the knob's jerk near its baseline's at no cost at factor 1 (docs/results.md).
+MAIN_JOB_TRAIN_OPTIONS: dict[str, Any] = {"comfort_weight": 1.0}
 #: Grouped split seeds: the test split of one seed holds about 11 events, so one seed's figures are noisy and the
 #: report's verdict gives each figure's spread over the seeds.
 MAIN_JOB_SEEDS = 3
@@ -170,7 +174,8 @@ def run_pipeline(
         budget_minutes: training wall time [min] for all the runs together.
         workers: training processes (default: one per core, at most two).
         train: False stops after the summary (stages 1-3).
-        train_config: a :class:`~editfollower.train.TrainConfig` for every run (default: its defaults).
+        train_config: a :class:`~editfollower.train.TrainConfig` for every run (default: its defaults with
+            :data:`MAIN_JOB_TRAIN_OPTIONS`).
         model_options: extra ModelConfig fields for every model, over :data:`MAIN_JOB_MODEL_OPTIONS` (e.g.
             ``{"hidden": 8}`` for a quick check).
     """
@@ -230,7 +235,14 @@ def run_pipeline(
 
     files.update(
         _train_and_evaluate(
-            out, files["events"], (seed, seeds), budget_minutes, workers, stages, train_config, model_options
+            out,
+            files["events"],
+            (seed, seeds),
+            budget_minutes,
+            workers,
+            stages,
+            train_config or TrainConfig(**MAIN_JOB_TRAIN_OPTIONS),
+            model_options,
         )
     )
     stage_done("train and evaluate")

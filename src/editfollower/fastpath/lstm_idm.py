@@ -44,12 +44,13 @@ def _observed(observation: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return observation[..., Feature.GAP], observation[..., Feature.V_FOLLOWER], observation[..., Feature.V_LEADER]
 
 
-def idm_derivatives(observations: Tensor, params: Tensor) -> tuple[Tensor, Tensor]:
+def idm_derivatives(observations: Tensor, params: Tensor, coolness: float) -> tuple[Tensor, Tensor]:
     """Elementwise derivatives of :func:`~editfollower.physics.idm_acceleration`, by autograd through it.
 
     Args:
         observations: (F, B, 4) raw ``[gap, v_leader, v_follower, dv]`` of every step.
         params: (6, F, B) physical IDM parameters, rows ordered as :data:`IDM_BOUNDS`.
+        coolness: the model's (:attr:`~editfollower.models.base.ModelConfig.coolness`).
 
     Returns:
         d acceleration / d params (6, F, B); d acceleration / d observation (F, B, 4) (dv, unused, is 0).
@@ -58,7 +59,7 @@ def idm_derivatives(observations: Tensor, params: Tensor) -> tuple[Tensor, Tenso
         observations = observations.detach().requires_grad_()
         params = params.detach().requires_grad_()
         gap, v_follower, v_leader = _observed(observations)
-        acceleration = idm_acceleration(gap, v_follower, v_leader, IDMParams(*params.unbind(0)))
+        acceleration = idm_acceleration(gap, v_follower, v_leader, IDMParams(*params.unbind(0)), coolness)
         # each output depends on its own step's inputs only: the gradient of the sum is the elementwise derivative
         d_params, d_observations = torch.autograd.grad(acceleration.sum(), (params, observations))
     return d_params, d_observations
@@ -111,6 +112,7 @@ class DecoderStep:
         self.inputs = (h0, c0, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh, trunk.weight, trunk.bias)
         self.inputs += tuple(t for head in heads for t in (head.weight, head.bias))
         self.mean, self.std = model.state_mean, model.state_std
+        self.coolness = model.config.coolness
         d = h0.shape[1]
         self.z = z
         with torch.no_grad():
@@ -150,13 +152,13 @@ class DecoderStep:
         self.observations.append(observation)
         self.sigmoids.append(sig)
         gap, v_follower, v_leader = _observed(observation)
-        return idm_acceleration(gap, v_follower, v_leader, params)
+        return idm_acceleration(gap, v_follower, v_leader, params, self.coolness)
 
     def _start_backward(self) -> None:
         """The IDM's derivatives at every step, the recurrent adjoints and the gradient accumulators."""
         sig = torch.stack(self.sigmoids, dim=1)  # (6, F, B)
         params = sig * self.scale.unsqueeze(2) + self.lo.unsqueeze(2)  # the forward's parameters, op for op
-        d_params, self.d_obs_idm = idm_derivatives(torch.stack(self.observations), params)
+        d_params, self.d_obs_idm = idm_derivatives(torch.stack(self.observations), params, self.coolness)
         d_raw = d_params * ((1.0 - sig) * sig * self.scale.unsqueeze(2))  # through the squash
         self.d_head = d_raw if self.z is None else torch.cat([d_raw, d_raw * self.z])  # [param | slope] head
         self.observations, self.sigmoids = [], []
@@ -288,6 +290,7 @@ class LSTMIDMInference:
         self.z = model.standardize_psi(psi) if model.config.conditioned else None  # (B,) or None
         self.cell = InferenceCell(cell_weights(model.decoder), h, c, self.z)
         self.mean, self.std = model.state_mean, model.state_std
+        self.coolness = model.config.coolness
         trunk, d = model.trunk[0], h.shape[1]
         heads = [model.param_head] + ([model.slope_head] if self.z is not None else [])
         w_x = None  # the trunk sees h and psi, not the state x
@@ -308,7 +311,7 @@ class LSTMIDMInference:
             raw = torch.addcmul(raw[:N_IDM], self.z, raw[N_IDM:])
         params = IDMParams(*raw.sigmoid_().mul_(self.scale).add_(self.lo).unbind(0))  # IDMParams.from_raw
         gap, v_follower, v_leader = _observed(observation)
-        return idm_acceleration(gap, v_follower, v_leader, params)
+        return idm_acceleration(gap, v_follower, v_leader, params, self.coolness)
 
 
 def lstm_idm_inference(

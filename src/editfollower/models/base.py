@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from editfollower.discourtesy import METRICS
-from editfollower.physics import ACCEL_LIMIT, Rollout, rollout
+from editfollower.physics import ACCEL_LIMIT, COOLNESS, Rollout, rollout
 from editfollower.types import N_STATE_FEATURES
 from editfollower.windows import Normalization
 
@@ -42,6 +42,10 @@ class ModelConfig:
             the default: every metric is positive and right-skewed, and a request of 0.5x should weigh the same
             for a calm and a lively driver) or ``linear`` (standardized psi, the paper's; needed for
             ``mode="paper"`` labels, which can be negative).
+        cah: IDM-driven models (``idm``, ``lstm_idm``) only: drive the ACC model, IDM blended with the
+            constant-acceleration heuristic (:data:`~editfollower.physics.COOLNESS`), instead of the paper's
+            plain IDM (the default), so that a gap below the desired one is opened by easing off rather than by
+            braking hard (figures: docs/results.md).
     """
 
     name: str
@@ -54,6 +58,7 @@ class ModelConfig:
     idm_per_step: bool = True
     dropout: float = 0.0
     psi_scale: str = "log"
+    cah: bool = False
 
     def __post_init__(self) -> None:
         if self.psi_scale not in ("log", "linear"):
@@ -69,6 +74,11 @@ class ModelConfig:
         the conditioned variant (``Edit_IDM``, ``Edit_LSTM_IDM``...)."""
         base = {"lstm": "LSTM", "lstm_idm": "LSTM_IDM", "transformer": "Transformer", "idm": "IDM"}[self.name]
         return f"Edit_{base}" if self.conditioned else base
+
+    @property
+    def coolness(self) -> float:
+        """The ``coolness`` an IDM-driven model passes to :func:`~editfollower.physics.idm_acceleration`."""
+        return COOLNESS if self.cah else 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form."""

@@ -65,7 +65,7 @@ class IDMFollower(CarFollowingModel):
     def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
         """observation (B, 4) raw -> IDM acceleration (B,) [m/s^2]; the state does not change."""
         gap, v_leader, v_follower = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))
-        return idm_acceleration(gap, v_follower, v_leader, state), state
+        return idm_acceleration(gap, v_follower, v_leader, state, self.config.coolness), state
 
     def describe(self) -> dict[str, float]:
         """Parameter name -> value [SI units], for reports.

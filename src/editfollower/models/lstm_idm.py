@@ -72,7 +72,7 @@ class LSTMIDMFollower(CarFollowingModel):
             h, c = self.decoder(self.inputs(observation, psi), (h, c))
             params = IDMParams.from_raw(self.raw_params(h, psi))
         gap, v_leader, v_follower = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))
-        return idm_acceleration(gap, v_follower, v_leader, params), (h, c, psi, params)
+        return idm_acceleration(gap, v_follower, v_leader, params, self.config.coolness), (h, c, psi, params)
 
     def idm_parameters(self, history: Tensor, psi: Tensor | None) -> IDMParams:
         """The per-event IDM parameters the model picks for ``history`` (B, H, 4) and ``psi`` (B,)."""
