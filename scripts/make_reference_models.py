@@ -21,16 +21,18 @@ from editfollower.data import load_events
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
 from editfollower.reference import INDEX, MODELS_DIR
 
-#: name -> (what it is, the `editfollower train` arguments after the event store)
+#: name -> (what it is, the `editfollower train` arguments after the event store): the main job's settings
+#: (pipeline.MAIN_JOB_MODEL_OPTIONS, MAIN_JOB_TRAIN_OPTIONS), split seed 0
 MODELS: dict[str, tuple[str, list[str]]] = {
     "edit_lstm_idm_headway": (
-        "Edit_LSTM_IDM (headway, one IDM parameter set per event): the ACC knob; psi is the inverse time gap, so"
-        " a factor above 1 shortens the gap",
-        ["--model", "lstm_idm", "--courtesy", "headway", "--per-event"],
+        "Edit_LSTM_IDM (headway, one IDM parameter set per event, the ACC model: IDM with the constant-acceleration"
+        " heuristic): the ACC knob; psi is the inverse time gap, so a factor above 1 shortens the gap",
+        ["--model", "lstm_idm", "--courtesy", "headway", "--per-event", "--cah", "--comfort-weight", "1"],
     ),
     "lstm_idm": (
-        "LSTM_IDM baseline (one IDM parameter set per event): drives like the driver its history shows, no knob",
-        ["--model", "lstm_idm", "--courtesy", "none", "--per-event"],
+        "LSTM_IDM baseline (one IDM parameter set per event, the ACC model): drives like the driver its history"
+        " shows, no knob",
+        ["--model", "lstm_idm", "--courtesy", "none", "--per-event", "--cah"],
     ),
 }
 DEFAULT = "edit_lstm_idm_headway"

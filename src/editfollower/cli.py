@@ -34,7 +34,7 @@ from editfollower.errors import EditFollowerError
 CHECKPOINT_HELP = "a trained checkpoint (model.pt), or a shipped model's name: default (the headway ACC knob)"
 # the main command's defaults, here so that parsing does not import torch (tests/test_cli.py checks that
 # editfollower.pipeline keeps the same)
-DEFAULT_PIPELINE_BUDGET = 9.0  # [min] training time
+DEFAULT_PIPELINE_BUDGET = 11.0  # [min] training time
 DEFAULT_PIPELINE_SEEDS = 3  # grouped split seeds
 
 

@@ -41,7 +41,7 @@ from editfollower.summary import format_summary, plot_summary, summarize
 from editfollower.train import TrainConfig
 
 #: Training wall time of the pipeline [min]: the README's main command must finish in 15 min on two cores.
-DEFAULT_BUDGET_MINUTES = 9.0
+DEFAULT_BUDGET_MINUTES = 11.0
 STAGES = 6
 
 #: What the main job trains: IDM and LSTM_IDM, each as a baseline and as an Edit_ model of the headway knob (four
