@@ -30,6 +30,10 @@ CONFIGS = {
     "LSTM_IDM-event": ModelConfig("lstm_idm", hidden=8, idm_per_step=False),
     "Edit_LSTM_IDM-event": ModelConfig("lstm_idm", conditioned=True, metric="jerk", hidden=8, idm_per_step=False),
     "IDM": ModelConfig("idm"),
+    "Edit_IDM-acc": ModelConfig("idm", conditioned=True, metric="headway", cah=True),
+    "Edit_LSTM_IDM-event-acc": ModelConfig(
+        "lstm_idm", conditioned=True, metric="headway", hidden=8, idm_per_step=False, cah=True
+    ),
     "Edit_Transformer": ModelConfig(
         "transformer", conditioned=True, metric="speed", hidden=8, heads=2, decoder_layers=2
     ),
