@@ -453,3 +453,14 @@ def test_cli_errors_are_one_line_with_status_2(argv, message, tmp_path, monkeypa
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1 and message in err
+
+
+def test_architecture_options_reach_only_the_models_they_are_for(tmp_path):
+    options = {"hidden": 8, "idm_per_step": False, "cah": True}
+    configs = {
+        spec.name: benchmark._run_settings(spec, tmp_path / spec.run_id, TINY, options, lambda s: None)[0]
+        for spec in benchmark.plan_runs(["idm", "lstm", "lstm_idm", "transformer"], [], 1)
+    }
+    assert all(c.hidden == 8 for c in configs.values())
+    assert [n for n, c in configs.items() if c.cah] == ["idm", "lstm_idm"]
+    assert [n for n, c in configs.items() if not c.idm_per_step] == ["lstm_idm"]

@@ -355,7 +355,8 @@ def _run_settings(
     if spec_path.is_file():
         saved = _read_json(spec_path)
         return ModelConfig(**saved["model_config"]), TrainConfig.from_dict(saved["train_config"])
-    own = {k: v for k, v in options.items() if k != "idm_per_step" or spec.name == "lstm_idm"}
+    applies = {"idm_per_step": ("lstm_idm",), "cah": ("idm", "lstm_idm")}  # options of some architectures only
+    own = {k: v for k, v in options.items() if spec.name in applies.get(k, (spec.name,))}
     model_config = ModelConfig(spec.name, conditioned=spec.conditioned, metric=spec.metric, **own)
     config = dataclasses.replace(base_config, seed=spec.seed, split_seed=spec.seed, budget_minutes=share(spec))
     if warm_start and spec.conditioned:
@@ -481,7 +482,7 @@ def run_benchmark(
         budget_minutes: wall time of this invocation [min], shared out over the runs (None: no limit).
         train_config: settings shared by every run (its seed, split_seed and budget_minutes are set per run).
         model_options: extra :class:`~editfollower.models.ModelConfig` fields (``hidden``, ``idm_per_step``...;
-            ``idm_per_step`` goes to ``lstm_idm`` only).
+            ``idm_per_step`` goes to ``lstm_idm`` only, ``cah`` to ``idm`` and ``lstm_idm``).
         progress: training progress bars.
         log: where the per-run progress lines go.
         shard: (I, N): train and evaluate only the I-th of N shares of the plan (:func:`shard_runs`, balanced by
