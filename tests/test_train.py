@@ -25,7 +25,8 @@ from editfollower.knob import knob_shortfall
 from editfollower.losses import LossTerms, batch_loss, direction_hinge, jerk_excess, masked_mse
 from editfollower.models import MODELS, ModelConfig, build_model
 from editfollower.physics import IDMParams, Rollout, idm_acceleration, rollout
-from editfollower.train import RUN_FILES, TrainConfig, resolve_device, train
+from editfollower.run_dir import RUN_FILES
+from editfollower.train import TrainConfig, resolve_device, train
 from editfollower.windows import Normalization, WindowBatch, make_windows
 from tests.ddp_worker import tiny_config, tiny_events, tiny_model
 from tests.helpers import make_event

@@ -41,11 +41,8 @@ reads and writes the run directory; what it read on resume is broadcast, so the 
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import math
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -56,46 +53,21 @@ import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
-from editfollower.checkpoint import checkpoint_payload, dataset_fingerprint, read_payload, save_checkpoint
+from editfollower.checkpoint import checkpoint_payload, dataset_fingerprint, save_checkpoint
 from editfollower.data.split import split_events
 from editfollower.distributed import agree, broadcast_object, init_distributed, shard
 from editfollower.errors import DataError, EditFollowerError
-from editfollower.files import atomic_write
 from editfollower.knob import knob_shortfall
 from editfollower.losses import ANCHORS, LossTerms, batch_loss, request_anchor
 from editfollower.metrics import sweep
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
+from editfollower.run_dir import TrainState, open_run, remove_stale_temporaries, write_log
 from editfollower.types import Event
 from editfollower.warm_start import load_baseline, warm_start
 from editfollower.windows import HISTORY_S, HORIZON_S, HZ, Normalization, WindowBatch, make_windows
 
-LOG_COLUMNS = (
-    "epoch",
-    "train_total",
-    "train_speed",
-    "train_spacing",
-    "train_courtesy",
-    "train_courtesy_extra",
-    "train_safety",
-    "train_knob",
-    "val_total",
-    "val_speed",
-    "val_spacing",
-    "val_courtesy",
-    "val_courtesy_extra",
-    "val_knob",
-    "val_sweep_spearman",
-    "val_wrong_way",
-    "val_behaved_ratio",
-    "val_knob_shortfall",
-    "seconds",
-    "best",
-)
 #: The loss terms of :class:`~editfollower.losses.LossTerms`, in a fixed order for reductions across ranks.
 TERMS = ("total", "speed", "spacing", "courtesy", "courtesy_extra", "safety", "knob")
-#: Training settings a resume may change: they decide when to stop, not the numbers of any epoch.
-RESUMABLE_KEYS = frozenset({"epochs", "patience", "budget_minutes"})
-RUN_FILES = ("model.pt", "last.pt", "log.csv")
 #: How the kept checkpoint is chosen (see the module docstring).
 SELECTIONS = ("knob", "loss")
 #: The validation sweep's figures in the per-epoch log (NaN where no sweep runs).
@@ -194,30 +166,6 @@ class TrainConfig:
         return cls(**data)
 
 
-@dataclass
-class TrainState:
-    """What survives between epochs (and in ``last.pt``).
-
-    Attributes:
-        epoch: finished epochs. best_val, best_epoch: validation loss of the kept epoch and its (1-based) number.
-        best_shortfall: the kept epoch's knob shortfall (0 for baselines and ``selection="loss"``);
-        :func:`selection_score` of the two is what the kept epoch minimises.
-        stale_epochs: finished epochs since the last improvement. log: one dict per finished epoch (LOG_COLUMNS).
-        seconds: training wall time of the finished epochs [s], summed over resumes (rank 0's clock).
-        world_size: processes of the last session (a resume under another world size trains on, with other
-            per-rank request draws).
-    """
-
-    epoch: int = 0
-    best_val: float = math.inf
-    best_epoch: int = -1
-    best_shortfall: float = 0.0
-    stale_epochs: int = 0
-    log: list[dict[str, float]] = field(default_factory=list)
-    seconds: float = 0.0
-    world_size: int = 1
-
-
 @dataclass(frozen=True)
 class TrainResult:
     """Where a finished run put its files, and its best validation figures.
@@ -293,23 +241,6 @@ def _generator(*seeds: int) -> torch.Generator:
     return torch.Generator().manual_seed(value)
 
 
-def _write_log(path: Path, log: list[dict[str, float]]) -> None:
-    """log.csv from the state's rows, atomically and synced to disk."""
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=LOG_COLUMNS, lineterminator="\n")
-    writer.writeheader()
-    for row in log:
-        writer.writerow({k: row.get(k, "") for k in LOG_COLUMNS})
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "w", encoding="utf-8", newline="") as handle:
-            handle.write(buffer.getvalue())
-            handle.flush()
-            os.fsync(handle.fileno())
-
-    atomic_write(path, write, ".csv")
-
-
 def training_loss(
     model: torch.nn.Module, batch: WindowBatch, config: TrainConfig, generator: torch.Generator | None
 ) -> LossTerms:
@@ -350,69 +281,9 @@ def _loss_sums(
     return sums, len(windows)
 
 
-def _resume_problems(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
-    """What differs between the saved run's settings and this call's (empty: resumable)."""
-    problems = []
-    if saved.get("fingerprint") != meta["fingerprint"]:
-        problems.append(
-            f"other events (dataset fingerprint {str(saved.get('fingerprint'))[:12]} there, "
-            f"{meta['fingerprint'][:12]} here)"
-        )
-    for name, skip in (("model_config", frozenset()), ("train_config", RESUMABLE_KEYS)):
-        old, new = saved.get(name) or {}, meta[name]
-        keys = sorted((set(old) | set(new)) - skip)
-        show = lambda values, k: repr(values[k]) if k in values else "(unset)"  # noqa: E731
-        diff = [f"{k}: {show(old, k)} there, {show(new, k)} here" for k in keys if old.get(k) != new.get(k)]
-        if diff:
-            problems.append(f"another {name.replace('_', ' ')} ({'; '.join(diff)})")
-    return problems
-
-
-def _open_run(out: Path, resume: bool, meta: dict[str, Any]) -> tuple[str, Any]:
-    """Rank 0's look at the run directory: ``("fresh", None)``, ``("resume", saved state)`` or ``("error", text)``.
-
-    Errors travel as text so that every rank raises the same one instead of waiting for rank 0 forever.
-    """
-    last_path = out / "last.pt"
-    existing = [name for name in RUN_FILES if (out / name).exists()]
-    if not resume:
-        if existing:
-            return "error", (
-                f"{out} already holds a training run ({', '.join(existing)}); pass resume (--resume) to continue "
-                "it, or pick another --out"
-            )
-        return "fresh", None
-    if not last_path.exists():
-        return "fresh", None  # killed before its first epoch ended: nothing to lose
-    try:
-        payload = read_payload(last_path)
-    except EditFollowerError as error:
-        return "error", f"cannot resume: {error}"
-    saved = payload.get("extra", {}).get("resume")
-    if not isinstance(saved, dict) or not {"meta", "optimizer", "state"} <= set(saved):
-        return "error", f"{last_path}: cannot resume: the file holds no training state (not a last.pt?)"
-    try:
-        TrainState(**saved["state"])
-    except TypeError:
-        return "error", f"{last_path}: cannot resume: its training state is not one this editfollower reads"
-    problems = _resume_problems(saved["meta"], meta)
-    if problems:
-        return "error", (
-            f"{last_path}: cannot resume: that run was made with {'; and '.join(problems)}. Resume with the same "
-            "settings and events, or pick another --out"
-        )
-    return "resume", {"state_dict": payload["state_dict"], "optimizer": saved["optimizer"], "state": saved["state"]}
-
-
-def _remove_stale_temporaries(out: Path) -> None:
-    """Delete temporary files that a killed write of ours left behind (never anything else)."""
-    for name in RUN_FILES:
-        for tmp in out.glob(f".{name}.*.tmp*"):
-            tmp.unlink(missing_ok=True)
-
-
 def _read_baseline(config: TrainConfig, fingerprint: str) -> tuple[str, Any]:
-    """Rank 0's read of the warm-start baseline: ``("ok", model)`` or ``("error", text)`` (see :func:`_open_run`)."""
+    """Rank 0's read of the warm-start baseline: ``("ok", model)`` or ``("error", text)`` (as
+    :func:`~editfollower.run_dir.open_run` answers)."""
     try:
         return "ok", load_baseline(str(config.warm_start), fingerprint)
     except EditFollowerError as error:
@@ -560,7 +431,7 @@ def _save_epoch(
         out / "last.pt",
         checkpoint_payload(core, config.to_dict(), meta["fingerprint"], {**extra, "resume": resume_state}),
     )
-    _write_log(out / "log.csv", state.log)
+    write_log(out / "log.csv", state.log)
 
 
 def _epoch_line(name: str, row: dict[str, float], val: dict[str, float], knob: dict[str, float] | None) -> str:
@@ -590,7 +461,7 @@ def _start_run(
     """Open the run directory (rank 0 decides, every rank follows): a fresh run (warm-started from the baseline
     if ``config.warm_start``) or the state of ``last.pt`` loaded into ``model`` and ``optimizer``."""
     rank, world, device = where
-    status, saved = _open_run(out, resume, meta) if rank == 0 else (None, None)
+    status, saved = open_run(out, resume, meta) if rank == 0 else (None, None)
     status, saved = broadcast_object((status, saved), world)
     if status == "error":
         raise EditFollowerError(saved)
@@ -609,9 +480,9 @@ def _start_run(
         del baseline
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        _remove_stale_temporaries(out)
+        remove_stale_temporaries(out)
         if status == "resume":
-            _write_log(out / "log.csv", state.log)  # a kill between last.pt and log.csv left the log behind
+            write_log(out / "log.csv", state.log)  # a kill between last.pt and log.csv left the log behind
     state.world_size = world
     return state
 
