@@ -370,16 +370,15 @@ def _model_names(models: Sequence[str], metrics: Sequence[str]) -> None:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train one model (a baseline with ``--courtesy none``, else an Edit_ model of that psi metric)."""
-    from editfollower.models import ModelConfig
+    from editfollower.models import ARCHITECTURE_OPTIONS, ModelConfig
     from editfollower.train import train
 
     courtesy = args.courtesy.lower()
     _model_names([args.model], [] if courtesy == "none" else [courtesy])
-    if args.per_event and args.model != "lstm_idm":
-        raise EditFollowerError("--per-event applies to --model lstm_idm only")
+    for flag, given, option in (("--per-event", args.per_event, "idm_per_step"), ("--cah", args.cah, "cah")):
+        if given and args.model not in ARCHITECTURE_OPTIONS[option]:
+            raise EditFollowerError(f"{flag} applies to --model {' and '.join(ARCHITECTURE_OPTIONS[option])} only")
     _set_threads(args.threads)
-    if args.cah and args.model not in ("idm", "lstm_idm"):
-        raise EditFollowerError("--cah applies to --model idm and lstm_idm only")
     options: dict[str, Any] = {"idm_per_step": not args.per_event, "cah": args.cah}
     if args.hidden is not None:
         options["hidden"] = args.hidden

@@ -58,7 +58,7 @@ from editfollower.errors import DataError, EditFollowerError
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
 from editfollower.experiments.jsonfiles import read_json, write_json
 from editfollower.experiments.records import Results, write_results
-from editfollower.models import MODELS, ModelConfig
+from editfollower.models import ARCHITECTURE_OPTIONS, MODELS, ModelConfig
 from editfollower.tables import ARCHITECTURES
 from editfollower.train import TrainConfig, train
 from editfollower.types import Event
@@ -355,8 +355,7 @@ def _run_settings(
     if spec_path.is_file():
         saved = _read_json(spec_path)
         return ModelConfig(**saved["model_config"]), TrainConfig.from_dict(saved["train_config"])
-    applies = {"idm_per_step": ("lstm_idm",), "cah": ("idm", "lstm_idm")}  # options of some architectures only
-    own = {k: v for k, v in options.items() if spec.name in applies.get(k, (spec.name,))}
+    own = {k: v for k, v in options.items() if spec.name in ARCHITECTURE_OPTIONS.get(k, (spec.name,))}
     model_config = ModelConfig(spec.name, conditioned=spec.conditioned, metric=spec.metric, **own)
     config = dataclasses.replace(base_config, seed=spec.seed, split_seed=spec.seed, budget_minutes=share(spec))
     if warm_start and spec.conditioned:

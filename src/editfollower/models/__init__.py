@@ -4,7 +4,7 @@ model is judged against at the same request."""
 
 from __future__ import annotations
 
-from editfollower.models.base import CarFollowingModel, ModelConfig
+from editfollower.models.base import ARCHITECTURE_OPTIONS, CarFollowingModel, ModelConfig
 from editfollower.models.idm import IDMFollower
 from editfollower.models.lstm import LSTMFollower
 from editfollower.models.lstm_idm import LSTMIDMFollower
@@ -34,4 +34,4 @@ def build_model(config: ModelConfig, normalization: Normalization) -> CarFollowi
     return MODELS[config.name](config, normalization)
 
 
-__all__ = ["MODELS", "CarFollowingModel", "ModelConfig", "build_model", "register"]
+__all__ = ["ARCHITECTURE_OPTIONS", "MODELS", "CarFollowingModel", "ModelConfig", "build_model", "register"]

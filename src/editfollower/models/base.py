@@ -19,6 +19,10 @@ from editfollower.physics import ACCEL_LIMIT, COOLNESS, Rollout, rollout
 from editfollower.types import N_STATE_FEATURES
 from editfollower.windows import Normalization
 
+#: ModelConfig fields that only some architectures read -> those architectures (elsewhere the field is ignored,
+#: so the CLI refuses it and the benchmark leaves it at its default).
+ARCHITECTURE_OPTIONS: dict[str, tuple[str, ...]] = {"idm_per_step": ("lstm_idm",), "cah": ("idm", "lstm_idm")}
+
 
 @dataclass(frozen=True)
 class ModelConfig:
