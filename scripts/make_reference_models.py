@@ -27,7 +27,10 @@ MODELS: dict[str, tuple[str, list[str]]] = {
     "edit_lstm_idm_headway": (
         "Edit_LSTM_IDM (headway, one IDM parameter set per event, the ACC model: IDM with the constant-acceleration"
         " heuristic): the ACC knob; psi is the inverse time gap, so a factor above 1 shortens the gap",
-        ["--model", "lstm_idm", "--courtesy", "headway", "--per-event", "--cah", "--comfort-weight", "1"],
+        [
+            *("--model", "lstm_idm", "--courtesy", "headway", "--per-event", "--cah"),
+            *("--comfort-weight", "1", "--jerk-weight", "10"),
+        ],
     ),
     "lstm_idm": (
         "LSTM_IDM baseline (one IDM parameter set per event, the ACC model): drives like the driver its history"

@@ -15,6 +15,7 @@ from editfollower.physics import (
     IDMParams,
     cah_acceleration,
     idm_acceleration,
+    mean_square_jerk,
     rollout,
     spacing_update,
 )
@@ -168,3 +169,11 @@ def test_rollout_gradients_reach_the_parameters_through_every_step():
     out = rollout(policy, _history(gap=30.0, v_leader=20.0, v=20.0), leader, 0.1)
     out.gap[0, -1].backward()
     assert torch.isfinite(raw.grad).all() and raw.grad.abs().sum() > 0
+
+
+def test_mean_square_jerk_known_numbers_and_mask():
+    """dt 0.5 s: accelerations 0, 1, 1, 0 give jerks 2, 0, -2 -> mean square 8/3; masking the last sample leaves
+    the steps 2, 0 -> 2; a row with one valid sample has no step and gives 0."""
+    acceleration = torch.tensor([[0.0, 1.0, 1.0, 0.0]] * 3)
+    mask = torch.tensor([[True] * 4, [True, True, True, False], [True, False, False, False]])
+    assert mean_square_jerk(acceleration, mask, 0.5).tolist() == pytest.approx([8 / 3, 2.0, 0.0])

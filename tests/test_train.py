@@ -21,12 +21,20 @@ import torch.distributed as dist
 from editfollower.checkpoint import dataset_fingerprint, load_checkpoint, read_payload
 from editfollower.distributed import shard
 from editfollower.errors import EditFollowerError
-from editfollower.knob import knob_shortfall
-from editfollower.losses import LossTerms, batch_loss, direction_hinge, jerk_excess, masked_mse
+from editfollower.knob import comfort_gap, knob_shortfall
+from editfollower.losses import (
+    LossTerms,
+    batch_loss,
+    direction_hinge,
+    jerk_excess,
+    masked_mse,
+    psi_requests,
+    request_anchor,
+)
 from editfollower.models import MODELS, ModelConfig, build_model
-from editfollower.physics import IDMParams, Rollout, idm_acceleration, rollout
+from editfollower.physics import IDMParams, Rollout, idm_acceleration, mean_square_jerk, rollout
 from editfollower.run_dir import RUN_FILES
-from editfollower.train import TrainConfig, resolve_device, train
+from editfollower.train import SHORTFALL_WEIGHT, TrainConfig, resolve_device, train
 from editfollower.windows import Normalization, WindowBatch, make_windows
 from tests.ddp_worker import tiny_config, tiny_events, tiny_model
 from tests.helpers import make_event
@@ -73,6 +81,15 @@ def reference(tmp_path_factory, events):
     return out, result
 
 
+def test_comfort_gap_is_the_jerkiest_factors_excess_over_one_and_a_half_times_factor_one():
+    factors = (0.5, 1.0, 1.5)
+    assert comfort_gap(factors, (0.3, 0.2, 0.3)) == 0.0  # exactly 1.5x
+    assert comfort_gap(factors, (0.6, 0.2, 0.45)) == pytest.approx(0.6 / 0.3 - 1.0)
+    assert comfort_gap(factors, (float("nan"), 0.2, 0.36)) == pytest.approx(0.2)  # NaN factors left out
+    assert comfort_gap(factors, (0.6, float("nan"), 0.45)) == 0.0  # nothing to judge against
+    assert comfort_gap((0.5, 1.5), (0.6, 0.45)) == 0.0  # no factor 1 in the sweep
+
+
 def test_knob_shortfall_known_numbers():
     aims_met = {"sweep_spearman": 0.95, "wrong_way_fraction": 0.0, "behaved_ratio": 2.0}
     assert knob_shortfall(aims_met) == 0.0
@@ -106,12 +123,14 @@ def test_reference_run_writes_its_files(reference, events):
     assert result.epochs_run == 4 and result.stop_reason == "epochs"
     rows = read_log(out / "log.csv")
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
-    # the kept epoch has the lowest validation loss times (1 + the knob's shortfall on the validation sweep), and
-    # model.pt holds it
-    best = min(rows, key=lambda r: float(r["val_total"]) * (1 + float(r["val_knob_shortfall"])))
+    # the kept epoch has the lowest validation loss times (1 + 10 x the knob's and the comfort's shortfalls on the
+    # validation sweep), and model.pt holds it
+    shortfall = lambda r: float(r["val_knob_shortfall"]) + float(r["val_comfort_shortfall"])  # noqa: E731
+    assert all(math.isfinite(shortfall(r)) for r in rows)
+    best = min(rows, key=lambda r: float(r["val_total"]) * (1 + SHORTFALL_WEIGHT * shortfall(r)))
     assert int(best["epoch"]) == result.best_epoch
     assert float(best["val_total"]) == pytest.approx(result.best_val, rel=1e-12)
-    assert result.best_shortfall == pytest.approx(float(best["val_knob_shortfall"]), rel=1e-12)
+    assert result.best_shortfall == pytest.approx(shortfall(best), rel=1e-12)
     assert sum(int(r["best"]) for r in rows) >= 1
     checkpoint = load_checkpoint(result.checkpoint)
     assert checkpoint.config == tiny_model(edit=True, dropout=DROPOUT)
@@ -558,4 +577,25 @@ def test_the_comfort_term_adds_its_weight_times_the_excess_to_the_total(fhwa_win
         for w in (0.0, 3.0)
     ]
     assert losses[1].total > losses[0].total
+    assert losses[1].spacing == losses[0].spacing and losses[1].knob == losses[0].knob
+
+
+def test_the_jerk_term_adds_its_weight_times_the_mean_square_jerk_of_every_rollout(fhwa_windows):
+    """Factor 1 and the extras alike, and the rollouts themselves do not change."""
+    config = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8)
+    model = build_model(config, Normalization.fit(fhwa_windows))
+    options = dict(alpha=1.0, extra_requests=2)
+    losses = [
+        batch_loss(model, fhwa_windows, **options, generator=torch.Generator().manual_seed(0), jerk_weight=w)
+        for w in (0.0, 4.0)
+    ]
+    requests = psi_requests(
+        request_anchor(model, fhwa_windows, "history"), 2, (0.5, 1.5), torch.Generator().manual_seed(0)
+    )
+    with torch.no_grad():
+        out = model(
+            fhwa_windows.history.repeat(3, 1, 1), fhwa_windows.leader_speed.repeat(3, 1), fhwa_windows.dt, requests
+        )
+    jerk = mean_square_jerk(out.acceleration, fhwa_windows.mask.repeat(3, 1), fhwa_windows.dt).mean()
+    assert float((losses[1].total - losses[0].total).detach()) == pytest.approx(4.0 * float(jerk), rel=1e-4)
     assert losses[1].spacing == losses[0].spacing and losses[1].knob == losses[0].knob

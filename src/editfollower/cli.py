@@ -72,9 +72,15 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
         help=f"weight of the comfort term of the knob's other settings, 0 = off [{d.comfort_weight:g}]",
     )
     g.add_argument(
+        "--jerk-weight",
+        type=float,
+        help=f"weight of the mean square jerk of an Edit_ model's rollouts [m^2/s^6], 0 = off [{d.jerk_weight:g}]",
+    )
+    g.add_argument(
         "--selection",
         choices=SELECTIONS,
-        help=f"kept epoch: validation loss x (1 + knob shortfall on a validation sweep), or loss alone [{d.selection}]",
+        help="kept epoch: validation loss x (1 + knob and comfort shortfall on a validation sweep), or loss alone "
+        f"[{d.selection}]",
     )
     g.add_argument(
         "--anchor",

@@ -347,6 +347,7 @@ def train_config_from_args(args: argparse.Namespace, **fixed: Any):
         "knob_weight",
         "rank_weight",
         "comfort_weight",
+        "jerk_weight",
         "seed",
         "split_seed",
         "budget_minutes",
@@ -390,9 +391,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     knob = ""
     if conditioned and config.selection == "knob":
         knob = (
-            "knob aims met on validation, "
+            "knob and comfort aims met on validation, "
             if result.best_shortfall == 0
-            else f"knob aims missed on validation (shortfall {result.best_shortfall:.2f}), "
+            else f"knob or comfort aims missed on validation (shortfall {result.best_shortfall:.2f}), "
         )
     print(
         f"{model_config.display_name}: kept epoch {result.best_epoch} of {result.epochs_run}, {knob}validation loss "

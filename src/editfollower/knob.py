@@ -6,7 +6,7 @@ the product aims beyond the knob (cost at factor 1, comfort, collisions) that th
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 #: The aims of a working knob on a sweep of psi x 0.5 ... 1.5: mean per-event Spearman of factor vs behaved psi
@@ -67,6 +67,19 @@ def knob_gaps(summary: Mapping[str, float], metric: str | None = None) -> dict[s
 def knob_shortfall(summary: Mapping[str, float], metric: str | None = None) -> float:
     """How far a sweep falls short of the knob aims (0 when every aim is met): the sum of :func:`knob_gaps`."""
     return sum(knob_gaps(summary, metric).values())
+
+
+def comfort_gap(factors: Sequence[float], rms_jerk_per_factor: Sequence[float]) -> float:
+    """How far the jerkiest factor of a sweep exceeds :data:`COMFORT_JERK_RATIO_MAX` times the pooled RMS jerk at
+    factor 1, as a fraction of that allowance (0 within it, and 0 without a finite factor-1 figure). The comfort
+    aim is judged against the baseline, which training does not have; the model's own factor-1 rollout stands
+    in for it. factors, rms_jerk_per_factor: (K,) each, [m/s^3] for the second."""
+    jerk = dict(zip((float(f) for f in factors), (float(j) for j in rms_jerk_per_factor), strict=True))
+    reference = jerk.get(1.0, math.nan)
+    worst = max((j for j in jerk.values() if math.isfinite(j)), default=math.nan)
+    if not (math.isfinite(reference) and reference > 0 and math.isfinite(worst)):
+        return 0.0
+    return max(0.0, worst / (COMFORT_JERK_RATIO_MAX * reference) - 1.0)
 
 
 def knob_misses(

@@ -28,7 +28,7 @@ from torch import Tensor
 
 from editfollower.discourtesy import discourtesy
 from editfollower.knob import COMFORT_JERK_RATIO_MAX
-from editfollower.physics import Rollout
+from editfollower.physics import Rollout, mean_square_jerk
 from editfollower.windows import WindowBatch
 
 SAFE_GAP = 2.0  # [m] gaps below this are penalised (a collision is gap <= 0)
@@ -75,9 +75,7 @@ def jerk_excess(rollout: Rollout, mask: Tensor, b: int, extra_requests: int, dt:
         rollout: ((1 + extra_requests) B, F) rollouts, the factor-1 copies first. mask: the same rows' valid
             samples. b: B windows. dt: step [s].
     """
-    jerk = torch.diff(rollout.acceleration, dim=1) / dt
-    valid = (mask[:, 1:] & mask[:, :-1]).to(jerk.dtype)
-    mean_square = (jerk**2 * valid).sum(1) / valid.sum(1).clamp_min(1.0)  # ((1 + extra) B,)
+    mean_square = mean_square_jerk(rollout.acceleration, mask, dt)  # ((1 + extra) B,)
     allowed = COMFORT_JERK_RATIO_MAX**2 * mean_square[:b].detach().repeat(extra_requests)
     return torch.relu(mean_square[b:] - allowed).mean()
 
@@ -143,6 +141,7 @@ def batch_loss(
     rank_margin: float = 0.5,
     anchor: str = "history",
     comfort_weight: float = 0.0,
+    jerk_weight: float = 0.0,
 ) -> LossTerms:
     """Loss of one batch, with training at various psi for a conditioned model (see the module docstring).
 
@@ -169,6 +168,9 @@ def batch_loss(
         anchor: ``history`` (leak-free, the default) or ``recorded`` (the paper's recipe); see :data:`ANCHORS`.
         comfort_weight: weight of :func:`jerk_excess`, the comfort of the knob's other settings (0: off; it is
             part of ``total``, not a logged term of its own).
+        jerk_weight: weight of the mean square jerk [m^2/s^6] of every rollout of the batch, the factor-1 one
+            and the extras alike (0: off; part of ``total``). It keeps the knob's settings and "this driver"
+            smooth in absolute terms, where :func:`jerk_excess` only compares the settings with factor 1.
     """
     core = model.module if hasattr(model, "module") else model
     config = core.config
@@ -211,4 +213,6 @@ def batch_loss(
         total = total + rank_weight * extra_requests * direction_hinge(moved, turned, rank_margin).mean()
     if extra_requests and comfort_weight:
         total = total + comfort_weight * extra_requests * jerk_excess(out, all_mask, b, extra_requests, dt)
+    if jerk_weight:
+        total = total + jerk_weight * mean_square_jerk(out.acceleration, all_mask, dt).mean()
     return LossTerms(total, speed, spacing, courtesy, courtesy_extra, safety, knob)

@@ -20,7 +20,7 @@ from torch import Tensor
 from editfollower.definitions import MIN_SPEED_FOR_TIME_GAP, time_gap
 from editfollower.discourtesy import discourtesy
 from editfollower.models import CarFollowingModel
-from editfollower.physics import Rollout
+from editfollower.physics import Rollout, mean_square_jerk
 from editfollower.stats import pearson, spearman_rows
 from editfollower.windows import WindowBatch
 
@@ -211,9 +211,7 @@ def sweep(
         m = mask.double()
         gm.append(((r.gap.double() * m).sum(1) / m.sum(1)).numpy())
         sm.append(((r.speed.double() * m).sum(1) / m.sum(1)).numpy())
-        j = torch.diff(r.acceleration.double(), dim=1) / windows.dt
-        jm = (mask[:, 1:] & mask[:, :-1]).double()
-        jerk.append(torch.sqrt((j**2 * jm).sum(1) / jm.sum(1).clamp_min(1)).numpy())
+        jerk.append(torch.sqrt(mean_square_jerk(r.acceleration.double(), mask, windows.dt)).numpy())
     stack = lambda xs: np.stack(xs, axis=1)  # noqa: E731
     b = stack(behaved_psi)
     return Sweep(

@@ -3,6 +3,7 @@
 - :func:`spacing_update`: the paper's trapezoid gap update (eq. 2).
 - :func:`idm_acceleration`: the Intelligent Driver Model with guards so that no finite input gives NaN, and
   optionally its constant-acceleration heuristic (the ACC model of Kesting, Treiber and Helbing, 2010).
+- :func:`mean_square_jerk`: the comfort figure of a horizon, for the training loss and the sweep alike.
 - :func:`advance`: one closed-loop step (bounded command, speed >= 0, trapezoid gap); every closed loop uses it.
 - :func:`rollout`: the closed loop that drives every model through the horizon. At each step the policy sees
   the simulated gap and speed of its own follower (never the recorded follower) and the recorded leader, and
@@ -160,6 +161,14 @@ class Rollout:
     gap: Tensor
     acceleration: Tensor
     command: Tensor
+
+
+def mean_square_jerk(acceleration: Tensor, mask: Tensor, dt: float) -> Tensor:
+    """(B,) mean square jerk [m^2/s^6] of each row of ``acceleration`` (B, F) [m/s^2], ``diff / dt`` over the
+    steps whose two samples are both valid in ``mask`` (B, F); 0 for a row without such a step."""
+    jerk = torch.diff(acceleration, dim=1) / dt
+    valid = (mask[:, 1:] & mask[:, :-1]).to(jerk.dtype)
+    return (jerk**2 * valid).sum(1) / valid.sum(1).clamp_min(1.0)
 
 
 def advance(

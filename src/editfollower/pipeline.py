@@ -55,9 +55,10 @@ MAIN_JOB_METRICS: tuple[str, ...] = ("headway",)
 #: to it and kept its headway knob at no cost at factor 1. Every IDM-driven model drives the ACC model (``cah``):
 #: with the plain IDM a longer time gap started with braking at the 8 m/s^2 bound (docs/results.md).
 MAIN_JOB_MODEL_OPTIONS: dict[str, Any] = {"idm_per_step": False, "cah": True}
-#: Training settings of the main job besides TrainConfig's defaults: the knob settings' comfort term on (weight 1;
-#: with the ACC model the knob still costs nothing at factor 1, where weight 3 cost accuracy: docs/results.md).
-MAIN_JOB_TRAIN_OPTIONS: dict[str, Any] = {"comfort_weight": 1.0}
+#: Training settings of the main job besides TrainConfig's defaults: the Edit_ models' comfort terms on. The jerk
+#: term (weight 10 on the mean square jerk [m^2/s^6] of every rollout) brought Edit_LSTM_IDM's largest sweep jerk
+#: within 1.5x its baseline's; without it the wider knobs of some seeds drove twice as jerky (docs/results.md).
+MAIN_JOB_TRAIN_OPTIONS: dict[str, Any] = {"comfort_weight": 1.0, "jerk_weight": 10.0}
 #: Grouped split seeds: the test split of one seed holds about 11 events, so one seed's figures are noisy and the
 #: report's verdict gives each figure's spread over the seeds.
 MAIN_JOB_SEEDS = 3

@@ -40,6 +40,7 @@ LOG_COLUMNS = (
     "val_wrong_way",
     "val_behaved_ratio",
     "val_knob_shortfall",
+    "val_comfort_shortfall",
     "seconds",
     "best",
 )
@@ -54,7 +55,7 @@ class TrainState:
 
     Attributes:
         epoch: finished epochs. best_val, best_epoch: validation loss of the kept epoch and its (1-based) number.
-        best_shortfall: the kept epoch's knob shortfall (0 for baselines and ``selection="loss"``);
+        best_shortfall: the kept epoch's knob + comfort shortfall (0 for baselines and ``selection="loss"``);
         :func:`~editfollower.train.selection_score` of the two is what the kept epoch minimises.
         stale_epochs: finished epochs since the last improvement. log: one dict per finished epoch (LOG_COLUMNS).
         seconds: training wall time of the finished epochs [s], summed over resumes (rank 0's clock).

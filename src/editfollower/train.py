@@ -21,7 +21,9 @@ the paper's recipe, factors of the recorded horizon's psi (:mod:`editfollower.lo
 Selection (``selection="knob"``, the default): an ``Edit_`` model keeps the epoch with the lowest validation loss
 times ``1 + SHORTFALL_WEIGHT * shortfall``, where the shortfall (:func:`~editfollower.knob.knob_shortfall`) says how
 far a controllability sweep of the validation windows around the config's anchor (every 1 s stride, not only each
-event's first window: a 9-event sweep flips with one event) misses the knob aims. The validation loss alone
+event's first window: a 9-event sweep flips with one event) misses the knob aims, plus how far its jerkiest
+factor exceeds the comfort aim (:func:`~editfollower.knob.comfort_gap`: at most 1.5 times the pooled RMS jerk
+at factor 1, which stands in for the baseline's). The validation loss alone
 (``selection="loss"``, and always for baselines) is dominated by spacing and keeps early, half-controllable
 epochs; the shortfall inflates the loss rather than ranking first, so that a lucky early epoch that meets the
 aims on few windows does not win over better-trained ones. Early stopping counts epochs without improvement of
@@ -57,7 +59,7 @@ from editfollower.checkpoint import checkpoint_payload, dataset_fingerprint, sav
 from editfollower.data.split import split_events
 from editfollower.distributed import agree, broadcast_object, init_distributed, shard
 from editfollower.errors import DataError, EditFollowerError
-from editfollower.knob import knob_shortfall
+from editfollower.knob import comfort_gap, knob_shortfall
 from editfollower.losses import ANCHORS, LossTerms, batch_loss, request_anchor
 from editfollower.metrics import sweep
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
@@ -71,7 +73,7 @@ TERMS = ("total", "speed", "spacing", "courtesy", "courtesy_extra", "safety", "k
 #: How the kept checkpoint is chosen (see the module docstring).
 SELECTIONS = ("knob", "loss")
 #: The validation sweep's figures in the per-epoch log (NaN where no sweep runs).
-VALIDATION_KNOB_FIGURES = ("sweep_spearman", "wrong_way", "behaved_ratio", "knob_shortfall")
+VALIDATION_KNOB_FIGURES = ("sweep_spearman", "wrong_way", "behaved_ratio", "knob_shortfall", "comfort_shortfall")
 
 
 @dataclass(frozen=True)
@@ -95,16 +97,18 @@ class TrainConfig:
         from the recorded request's rollout by what the request moved; 0 = the paper's recipe). rank_weight:
         weight of the direction hinge of the same function (an extra request must move behaved psi at least half
         as far as it moved the request, in its direction; 0 = off). selection: how the kept checkpoint is
-        chosen: ``knob`` (validation loss inflated by the knob's shortfall on a validation sweep; baselines by
-        loss) or ``loss`` (validation loss alone); see the module docstring. anchor: what an ``Edit_`` model's
-        requests are factors of: ``history`` (the calibrated psi of each window's history, leak-free) or
-        ``recorded`` (the recorded horizon psi, the paper's recipe); a stored config without it was ``recorded``.
+        chosen: ``knob`` (validation loss inflated by the knob's and comfort's shortfall on a validation sweep;
+        baselines by loss) or ``loss`` (validation loss alone); see the module docstring. anchor: what an
+        ``Edit_`` model's requests are factors of: ``history`` (the calibrated psi of each window's history,
+        leak-free) or ``recorded`` (the recorded horizon psi, the paper's recipe); a stored config without it was
+        ``recorded``.
         warm_start: path of a trained baseline's ``model.pt`` (same architecture, events and training windows) an
         ``Edit_`` model starts from (:func:`~editfollower.warm_start.warm_start`: the baseline at every request);
         None: a fresh initialisation. A config, not an argument of :func:`train`, because it decides the numbers.
         comfort_weight: weight of the knob settings' comfort term (:func:`~editfollower.losses.jerk_excess`:
         an extra request's rollout at most ``knob.COMFORT_JERK_RATIO_MAX`` times as jerky as its factor-1
-        rollout; 0 = off).
+        rollout; 0 = off). jerk_weight: weight of the mean square jerk of every rollout of an ``Edit_`` model's
+        batch (:func:`~editfollower.physics.mean_square_jerk`, [m^2/s^6]; 0 = off).
     """
 
     epochs: int = 30
@@ -132,6 +136,7 @@ class TrainConfig:
     anchor: str = "history"
     warm_start: str | None = None
     comfort_weight: float = 0.0
+    jerk_weight: float = 0.0
 
     #: Settings that only an ``Edit_`` model's training reads (a baseline's loss has no psi, and it always keeps
     #: the epoch of lowest validation loss).
@@ -145,6 +150,7 @@ class TrainConfig:
         "anchor",
         "warm_start",
         "comfort_weight",
+        "jerk_weight",
     )
 
     def to_dict(self) -> dict[str, Any]:
@@ -160,7 +166,8 @@ class TrainConfig:
         data = dict(data)
         data.setdefault("anchor", "recorded")
         data.setdefault("warm_start", None)
-        data.setdefault("comfort_weight", 0.0)  # a dict from before the comfort term trained without it
+        data.setdefault("comfort_weight", 0.0)  # a dict from before the comfort terms trained without them
+        data.setdefault("jerk_weight", 0.0)
         if "request_range" in data:
             data["request_range"] = tuple(data["request_range"])
         return cls(**data)
@@ -172,9 +179,10 @@ class TrainResult:
 
     Attributes:
         out: run directory. checkpoint: ``out/model.pt``, the kept epoch's checkpoint. best_epoch, best_val: its
-        1-based epoch and validation loss. best_shortfall: its knob shortfall on the validation sweep (0: aims met;
-        0 for baselines and ``selection="loss"``). epochs_run: finished epochs (over all resumes). seconds: training
-        wall time of those epochs [s], summed over resumes. stop_reason: ``epochs``, ``patience`` or ``budget``.
+        1-based epoch and validation loss. best_shortfall: its knob + comfort shortfall on the validation sweep
+        (0: aims met; 0 for baselines and ``selection="loss"``). epochs_run: finished epochs (over all resumes).
+        seconds: training wall time of those epochs [s], summed over resumes. stop_reason: ``epochs``,
+        ``patience`` or ``budget``.
         model: the model in memory after the last epoch (not the best one: load ``checkpoint`` for that).
     """
 
@@ -259,6 +267,7 @@ def training_loss(
         rank_weight=config.rank_weight,
         anchor=config.anchor,
         comfort_weight=config.comfort_weight,
+        jerk_weight=config.jerk_weight,
     )
 
 
@@ -293,7 +302,7 @@ def _read_baseline(config: TrainConfig, fingerprint: str) -> tuple[str, Any]:
 def validation_knob(model: CarFollowingModel, windows: WindowBatch, config: TrainConfig) -> dict[str, float]:
     """The controllability sweep of a conditioned model on ``windows`` (psi = each window's anchor request, the one
     ``config.anchor`` trains with, times each factor): its Spearman, wrong-way fraction, behaved ratio and knob
-    shortfall."""
+    shortfall, and its comfort shortfall (:func:`~editfollower.knob.comfort_gap`)."""
     metric = model.config.metric
     mode, smooth = config.courtesy_mode, config.smooth
     base = request_anchor(model, windows, config.anchor, mode, smooth)
@@ -304,6 +313,7 @@ def validation_knob(model: CarFollowingModel, windows: WindowBatch, config: Trai
         "wrong_way": figures["wrong_way_fraction"],
         "behaved_ratio": figures["behaved_ratio"],
         "knob_shortfall": knob_shortfall(figures, metric),
+        "comfort_shortfall": comfort_gap(summary.factors, summary.rms_jerk_per_factor()),
     }
 
 
@@ -589,7 +599,7 @@ def train(
         train_mean, val, knob, seconds = _epoch_means(
             sums, steps, val_sums, val_count, knob, time.perf_counter() - epoch_start, (rank, world, device)
         )
-        shortfall = knob["knob_shortfall"] if check_knob else 0.0
+        shortfall = knob["knob_shortfall"] + knob["comfort_shortfall"] if check_knob else 0.0
         if not (math.isfinite(train_mean["total"]) and math.isfinite(val["total"])):
             raise EditFollowerError(
                 f"training diverged in epoch {epoch + 1} (training loss {train_mean['total']}, validation loss "
