@@ -568,34 +568,35 @@ def test_jerk_excess_is_the_extra_requests_jerk_beyond_the_allowed_ratio_of_thei
     assert float(jerk_excess(out, masked, 2, 1, 0.1)) == pytest.approx((100 + 91) / 2, rel=1e-5)
 
 
-def test_the_comfort_term_adds_its_weight_times_the_excess_to_the_total(fhwa_windows):
+@pytest.mark.parametrize("term", ["comfort_weight", "jerk_weight"])
+def test_the_comfort_terms_add_their_weight_times_their_jerk_figure_to_the_total(fhwa_windows, term):
+    """comfort_weight: E x the extras' jerk excess over their factor-1 rollout; jerk_weight: the mean square jerk
+    of every rollout, factor 1 and extras alike. Neither changes the rollouts or the other terms."""
     config = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8)
     model = build_model(config, Normalization.fit(fhwa_windows))
-    options = dict(alpha=1.0, extra_requests=2)
+    extra = 2
     losses = [
-        batch_loss(model, fhwa_windows, **options, generator=torch.Generator().manual_seed(0), comfort_weight=w)
-        for w in (0.0, 3.0)
-    ]
-    assert losses[1].total > losses[0].total
-    assert losses[1].spacing == losses[0].spacing and losses[1].knob == losses[0].knob
-
-
-def test_the_jerk_term_adds_its_weight_times_the_mean_square_jerk_of_every_rollout(fhwa_windows):
-    """Factor 1 and the extras alike, and the rollouts themselves do not change."""
-    config = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8)
-    model = build_model(config, Normalization.fit(fhwa_windows))
-    options = dict(alpha=1.0, extra_requests=2)
-    losses = [
-        batch_loss(model, fhwa_windows, **options, generator=torch.Generator().manual_seed(0), jerk_weight=w)
+        batch_loss(
+            model,
+            fhwa_windows,
+            alpha=1.0,
+            extra_requests=extra,
+            generator=torch.Generator().manual_seed(0),
+            **{term: w},
+        )
         for w in (0.0, 4.0)
     ]
     requests = psi_requests(
-        request_anchor(model, fhwa_windows, "history"), 2, (0.5, 1.5), torch.Generator().manual_seed(0)
+        request_anchor(model, fhwa_windows, "history"), extra, (0.5, 1.5), torch.Generator().manual_seed(0)
     )
+    mask = fhwa_windows.mask.repeat(1 + extra, 1)
     with torch.no_grad():
-        out = model(
-            fhwa_windows.history.repeat(3, 1, 1), fhwa_windows.leader_speed.repeat(3, 1), fhwa_windows.dt, requests
-        )
-    jerk = mean_square_jerk(out.acceleration, fhwa_windows.mask.repeat(3, 1), fhwa_windows.dt).mean()
-    assert float((losses[1].total - losses[0].total).detach()) == pytest.approx(4.0 * float(jerk), rel=1e-4)
+        history, leader = fhwa_windows.history.repeat(1 + extra, 1, 1), fhwa_windows.leader_speed.repeat(1 + extra, 1)
+        out = model(history, leader, fhwa_windows.dt, requests)
+    if term == "comfort_weight":
+        figure = extra * jerk_excess(out, mask, len(fhwa_windows), extra, fhwa_windows.dt)
+    else:
+        figure = mean_square_jerk(out.acceleration, mask, fhwa_windows.dt).mean()
+    assert float(figure) > 0
+    assert float((losses[1].total - losses[0].total).detach()) == pytest.approx(4.0 * float(figure), rel=1e-4)
     assert losses[1].spacing == losses[0].spacing and losses[1].knob == losses[0].knob
