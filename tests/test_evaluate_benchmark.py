@@ -6,6 +6,7 @@ import dataclasses
 import io
 import json
 import math
+import re
 import threading
 import time
 
@@ -425,7 +426,8 @@ def test_cli_train_and_evaluate(events, tmp_path, capsys):
     argv += ["--epochs", "1", "--batch-size", "16", "--max-windows", "32", "--hidden", "8"]
     argv += ["--request-range", "0.6,1.4"]
     assert main(argv) == 0
-    assert "Edit_LSTM: kept epoch 1 of 1, knob aims " in capsys.readouterr().out
+    kept = r"Edit_LSTM: kept epoch 1 of 1, knob (and comfort aims met|or comfort aims missed) on validation"
+    assert re.search(kept, capsys.readouterr().out)
     ckpt = load_checkpoint(run_dir / "model.pt")
     assert ckpt.config.metric == "speed" and ckpt.config.hidden == 8
     assert ckpt.train_config["selection"] == "knob" and ckpt.train_config["extra_requests"] == 5
