@@ -159,6 +159,29 @@ def test_normalization_stores_the_calibration_and_old_statistics_load_as_the_ide
         Normalization.from_dict(broken)
 
 
+def test_normalization_stores_how_history_psi_is_computed(events):
+    windows = windows_of(events)
+    normalization = Normalization.fit(windows, mode="paper", smooth=3)
+    assert (normalization.psi_dt, normalization.psi_mode, normalization.psi_smooth) == (windows.dt, "paper", 3)
+    for metric in ("speed", "headway"):
+        observed = normalization.observed_psi(windows.history, metric)
+        expected = normalization.anchor_psi(windows.history, windows.dt, metric, mode="paper", smooth=3)
+        assert torch.equal(observed, expected)
+    options = ("psi_dt", "psi_mode", "psi_smooth")
+    old = {k: v for k, v in normalization.to_dict().items() if k not in options}  # statistics older than them
+    loaded = Normalization.from_dict(old)
+    assert loaded.psi_dt is None
+    with pytest.raises(ValueError, match="predate the stored psi options"):
+        loaded.observed_psi(windows.history, "headway")
+    for key, value, match in (
+        ("psi_dt", -0.1, "psi_dt must be"),
+        ("psi_dt", "nan", "psi_dt must be"),
+        ("psi_mode", "x", "psi_mode must be"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            Normalization.from_dict({**normalization.to_dict(), key: value})
+
+
 def test_factor_one_carries_exactly_a_baselines_loss(events):
     windows = windows_of(events)
     model = edit_model(Normalization.fit(windows), metric="acceleration")

@@ -1,7 +1,8 @@
-"""IDM and Edit_IDM (IDM whose six raw parameters are affine in the standardized request): an untrained Edit_IDM
-is IDM at every request, gradients reach its slopes, checkpoints of both round-trip (a plain IDM checkpoint
-holds what it always held), and a short fit on synthetic drivers makes the time gap fall as the headway request
-rises."""
+"""IDM and Edit_IDM (IDM whose six raw parameters are affine in the standardized request, relative to the style
+the history shows): an untrained Edit_IDM is IDM at every request, at the observed style it is the fitted IDM
+whatever its slopes, gradients reach its slopes, checkpoints of both round-trip (a plain IDM checkpoint holds
+what it always held, an Edit_IDM config older than the relative map loads with the absolute one), and a short
+fit on synthetic drivers makes the time gap fall as the headway request rises."""
 
 from __future__ import annotations
 
@@ -57,11 +58,59 @@ def test_edit_idm_needs_a_request_and_steers_the_parameters(population, normaliz
     with torch.no_grad():
         edit.slope[1] = -1.0  # T falls as the standardized request rises
     psi_median = normalization.psi_median["headway"]
+    with pytest.raises(ValueError, match="Edit_IDM needs the psi its history shows"):
+        edit.params(torch.tensor([psi_median]))
     with torch.no_grad():
-        params = edit.params(torch.tensor([0.5, 1.0, 1.5]) * psi_median)
+        params = edit.params(torch.tensor([0.5, 1.0, 1.5]) * psi_median, torch.full((3,), psi_median))
     assert params.T.shape == (3,) and bool((params.T.diff() < 0).all())
     assert bool((params.v0 == params.v0[0]).all())  # the other slopes are still zero
     assert float(params.T.min()) > IDM_BOUNDS["T"][0] and float(params.T.max()) < IDM_BOUNDS["T"][1]
+
+
+def test_relative_edit_idm_is_the_fitted_idm_at_the_observed_style_and_moves_every_driver_alike(
+    population, normalization
+):
+    _, windows = population
+    edit = _edit_idm(normalization)
+    with torch.no_grad():
+        edit.raw.add_(0.2)
+        edit.slope.copy_(torch.linspace(-0.8, 0.6, len(IDM_BOUNDS)))
+        observed = edit.observed_psi(windows.history)
+        assert observed.shape == (len(windows),) and bool((observed > 0).all())
+        assert bool((observed.max() > 1.2 * observed.min()).item())  # the drivers differ
+        own = edit.begin(windows.history, observed)
+        twice = edit.begin(windows.history, 2.0 * observed)
+    fitted = edit.params(torch.ones(1), torch.ones(1)).as_dict()  # the request equals the observed style
+    for name in IDM_BOUNDS:
+        assert torch.allclose(own.as_dict()[name], fitted[name].expand(len(windows)), rtol=1e-6), name
+        moved = twice.as_dict()[name]
+        assert torch.allclose(moved, moved[0].expand_as(moved), rtol=1e-5), name  # the same move for every driver
+    assert float(twice.T[0]) < float(own.T[0])  # slope of T < 0: a larger request, a shorter desired time gap
+
+
+def test_absolute_edit_idm_and_older_configs(population, normalization, tmp_path):
+    events, windows = population
+    absolute = build_model(
+        ModelConfig("idm", conditioned=True, metric="headway", idm_request="absolute"), normalization
+    )
+    with torch.no_grad():
+        absolute.slope[1] = -1.0
+        median = normalization.psi_median["headway"]
+        a = absolute.begin(windows.history, torch.full((len(windows),), median))
+    assert torch.allclose(a.T, a.T[0].expand_as(a.T))  # one absolute request: one parameter set, whatever the history
+    assert absolute.observed_psi(windows.history) is None
+    with pytest.raises(ValueError, match="idm_request must be one of relative, absolute"):
+        ModelConfig("idm", conditioned=True, metric="headway", idm_request="sideways")
+    stored = absolute.config.to_dict()
+    del stored["idm_request"]  # what an Edit_IDM checkpoint of before the option holds
+    assert ModelConfig.from_dict(stored).idm_request == "absolute"
+    assert ModelConfig.from_dict({"name": "idm"}).idm_request == "relative"  # plain IDM never reads it
+    payload = checkpoint_payload(absolute, {}, dataset_fingerprint(events))
+    del payload["model_config"]["idm_request"]
+    loaded = load_checkpoint(save_checkpoint(tmp_path / "old.pt", payload)).model
+    with torch.no_grad():
+        b = loaded.begin(windows.history, torch.full((len(windows),), median))
+    assert loaded.config.idm_request == "absolute" and torch.equal(a.T, b.T)
 
 
 def test_gradients_reach_the_slopes_and_they_learn_at_the_idm_rate(population, normalization):
@@ -107,7 +156,7 @@ def test_describe_reports_the_fitted_function(normalization):
     median = normalization.psi_median["headway"]
     assert described["psi_median"] == median
     with torch.no_grad():
-        at = edit.params(torch.tensor([f * median for f in DESCRIBE_FACTORS]))
+        at = edit.params(torch.tensor([f * median for f in DESCRIBE_FACTORS]), torch.full((3,), median))
         raw0, w = edit.raw.tolist(), edit.slope.tolist()
     for i, name in enumerate(IDM_BOUNDS):
         assert described[f"{name}_raw0"] == pytest.approx(raw0[i]) and described[f"{name}_w"] == pytest.approx(w[i])

@@ -206,7 +206,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     path = reference.resolve(path)
     payload = read_payload(path)
     try:
-        config = ModelConfig(**payload["model_config"])
+        config = ModelConfig.from_dict(payload["model_config"])
         normalization = Normalization.from_dict(payload["normalization"])
         model = build_model(config, normalization)
         model.load_state_dict(payload["state_dict"])

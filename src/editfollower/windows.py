@@ -12,11 +12,12 @@ import math
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
-from editfollower.discourtesy import METRICS, discourtesy, history_psi
+from editfollower.discourtesy import METRICS, MODES, discourtesy, history_psi
 from editfollower.types import Event
 
 HZ = 10.0  # [1/s] default model rate
@@ -236,6 +237,8 @@ class Normalization:
         psi_log_mean, psi_log_std: metric -> statistics of log psi (psi > 0 only; NaN where psi can be <= 0).
         psi_calibration: metric -> :class:`PsiCalibration` of history psi onto horizon psi; None in a checkpoint
             older than the calibration (then the identity map, see :meth:`calibration`).
+        psi_dt, psi_mode, psi_smooth: the sample period [s] and psi options that history psi and its calibration
+            were computed with (:meth:`observed_psi`); ``psi_dt`` is None in statistics older than them.
     """
 
     state_mean: tuple[float, ...]
@@ -246,6 +249,9 @@ class Normalization:
     psi_log_mean: dict[str, float]
     psi_log_std: dict[str, float]
     psi_calibration: dict[str, PsiCalibration] | None = None
+    psi_dt: float | None = None
+    psi_mode: str = "magnitude"
+    psi_smooth: int = 1
 
     @classmethod
     def fit(cls, windows: WindowBatch, mode: str = "magnitude", smooth: int = 1) -> Normalization:
@@ -266,6 +272,9 @@ class Normalization:
             psi_log_mean={k: _log_stats(v)[0] for k, v in windows.psi.items()},
             psi_log_std={k: _log_stats(v)[1] for k, v in windows.psi.items()},
             psi_calibration=calibration,
+            psi_dt=float(windows.dt),
+            psi_mode=mode,
+            psi_smooth=int(smooth),
         )
 
     def calibration(self, metric: str) -> PsiCalibration:
@@ -288,6 +297,14 @@ class Normalization:
         psi = self.calibration(metric).apply(history_psi(history, dt, metric, mode=mode, smooth=smooth))
         median = torch.full_like(psi, self.psi_median[metric])
         return torch.where(torch.isfinite(psi) & (psi > 0), psi, median).to(history.dtype)
+
+    def observed_psi(self, history: torch.Tensor, metric: str) -> torch.Tensor:
+        """:meth:`anchor_psi` with the sample period and psi options these statistics were fitted with: the style
+        a model can observe in a history (B, H, 4) raw, oldest first -> (B,) raw psi. ValueError for statistics
+        older than those options."""
+        if self.psi_dt is None:
+            raise ValueError("these statistics predate the stored psi options (psi_dt): fit them again")
+        return self.anchor_psi(history, self.psi_dt, metric, mode=self.psi_mode, smooth=self.psi_smooth)
 
     def to_dict(self) -> dict:
         """JSON-friendly form (for checkpoints)."""
@@ -312,7 +329,27 @@ class Normalization:
             psi_log_mean=dict(data["psi_log_mean"]),
             psi_log_std=dict(data["psi_log_std"]),
             psi_calibration=None if calibration is None else {k: _calibration(v) for k, v in dict(calibration).items()},
+            psi_dt=_psi_dt(data.get("psi_dt")),
+            psi_mode=_choice(data.get("psi_mode", "magnitude"), MODES, "psi_mode"),
+            psi_smooth=int(data.get("psi_smooth", 1)),
         )
+
+
+def _choice(value: Any, allowed: Sequence[str], name: str) -> str:
+    """``value`` if it is one of ``allowed`` (ValueError otherwise)."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+    return str(value)
+
+
+def _psi_dt(value: Any) -> float | None:
+    """A stored sample period [s]: None stays None, else a finite positive float (ValueError otherwise)."""
+    if value is None:
+        return None
+    dt = float(value)
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"psi_dt must be a positive number of seconds, got {value!r}")
+    return dt
 
 
 def _calibration(data: dict) -> PsiCalibration:

@@ -354,7 +354,7 @@ def _run_settings(
     spec_path = run_dir / "run.json"
     if spec_path.is_file():
         saved = _read_json(spec_path)
-        return ModelConfig(**saved["model_config"]), TrainConfig.from_dict(saved["train_config"])
+        return ModelConfig.from_dict(saved["model_config"]), TrainConfig.from_dict(saved["train_config"])
     own = {k: v for k, v in options.items() if spec.name in ARCHITECTURE_OPTIONS.get(k, (spec.name,))}
     model_config = ModelConfig(spec.name, conditioned=spec.conditioned, metric=spec.metric, **own)
     config = dataclasses.replace(base_config, seed=spec.seed, split_seed=spec.seed, budget_minutes=share(spec))

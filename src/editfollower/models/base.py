@@ -21,7 +21,13 @@ from editfollower.windows import Normalization
 
 #: ModelConfig fields that only some architectures read -> those architectures (elsewhere the field is ignored,
 #: so the CLI refuses it and the benchmark leaves it at its default).
-ARCHITECTURE_OPTIONS: dict[str, tuple[str, ...]] = {"idm_per_step": ("lstm_idm",), "cah": ("idm", "lstm_idm")}
+ARCHITECTURE_OPTIONS: dict[str, tuple[str, ...]] = {
+    "idm_per_step": ("lstm_idm",),
+    "cah": ("idm", "lstm_idm"),
+    "idm_request": ("idm",),
+}
+#: How Edit_IDM's parameters follow a request (:attr:`ModelConfig.idm_request`).
+IDM_REQUESTS: tuple[str, ...] = ("relative", "absolute")
 
 
 @dataclass(frozen=True)
@@ -50,6 +56,9 @@ class ModelConfig:
             constant-acceleration heuristic (:data:`~editfollower.physics.COOLNESS`), instead of the paper's
             plain IDM (the default), so that a gap below the desired one is opened by easing off rather than by
             braking hard (figures: docs/results.md).
+        idm_request: Edit_IDM only: its parameters follow the request relative to the style its history shows
+            (``relative``, the default: at the driver's own observed psi it is the fitted IDM) or the absolute
+            request (``absolute``, the earlier map; a stored config without this field loads so).
     """
 
     name: str
@@ -63,10 +72,13 @@ class ModelConfig:
     dropout: float = 0.0
     psi_scale: str = "log"
     cah: bool = False
+    idm_request: str = "relative"
 
     def __post_init__(self) -> None:
         if self.psi_scale not in ("log", "linear"):
             raise ValueError(f"psi_scale must be 'log' or 'linear', got {self.psi_scale!r}")
+        if self.idm_request not in IDM_REQUESTS:
+            raise ValueError(f"idm_request must be one of {', '.join(IDM_REQUESTS)}, got {self.idm_request!r}")
         if self.conditioned and self.metric not in METRICS:
             raise ValueError(f"an Edit_ model needs a psi metric, one of {', '.join(METRICS)}; got {self.metric!r}")
         if not self.conditioned and self.metric is not None:
@@ -87,6 +99,15 @@ class ModelConfig:
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form."""
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; a stored Edit_IDM config without ``idm_request`` (older than it) loads as
+        ``absolute``, the mapping it was trained with. TypeError or ValueError if malformed."""
+        data = dict(data)
+        if data.get("name") == "idm" and data.get("conditioned") and "idm_request" not in data:
+            data["idm_request"] = "absolute"
+        return cls(**data)
 
 
 def bounded_acceleration(raw: Tensor) -> Tensor:
