@@ -1,6 +1,6 @@
 """Car-following models, registered by name. Each exists as a baseline and as an ``Edit_`` (psi-conditioned)
-variant; ``Edit_IDM`` (six IDM parameters affine in the standardized request) is the baseline every ``Edit_``
-model is judged against at the same request."""
+variant; ``Edit_IDM`` (six IDM parameters affine in the request's departure from the history's style) is the
+baseline every ``Edit_`` model is judged against at the same request."""
 
 from __future__ import annotations
 

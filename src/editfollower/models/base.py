@@ -37,7 +37,7 @@ class ModelConfig:
     Attributes:
         name: registry key (``lstm``, ``lstm_idm``, ``transformer``, ``idm``).
         conditioned: True for the ``Edit_`` variant (psi as input and a courtesy loss; for ``idm``, Edit_IDM:
-            the six parameters affine in the standardized request).
+            the six parameters affine in the standardized request, see ``idm_request``).
         metric: the psi metric a conditioned model obeys (``speed``, ``acceleration``, ``jerk``, ``headway``).
         hidden: LSTM hidden size / Transformer width.
         layers: encoder layers.
