@@ -204,8 +204,7 @@ class _LSTMIDMStep(_Graph):
 
 class _IDMBegin(_Graph):
     def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        m = self.model  # IDMFollower.params: global, or per request (relative to the history's style) for Edit_IDM
-        p = m.params(self.psi(psi), m.observed_psi(history)) if m.config.conditioned else m.params()
+        p = self.model.begin(history, self.psi(psi))  # IDMFollower.begin: global, or per request for Edit_IDM
         values = torch.stack([p.v0, p.T, p.a, p.b, p.delta, p.s0], dim=-1)  # (6,) or (B, 6)
         return (torch.zeros_like(history[:, 0, :1]) + values,)  # (B, 6): history gives B
 
