@@ -177,6 +177,8 @@ def test_normalization_stores_how_history_psi_is_computed(events):
         ("psi_dt", -0.1, "psi_dt must be"),
         ("psi_dt", "nan", "psi_dt must be"),
         ("psi_mode", "x", "psi_mode must be"),
+        ("psi_smooth", 2, "psi_smooth must be"),
+        ("psi_smooth", 1.5, "psi_smooth must be"),
     ):
         with pytest.raises(ValueError, match=match):
             Normalization.from_dict({**normalization.to_dict(), key: value})

@@ -331,7 +331,7 @@ class Normalization:
             psi_calibration=None if calibration is None else {k: _calibration(v) for k, v in dict(calibration).items()},
             psi_dt=_psi_dt(data.get("psi_dt")),
             psi_mode=_choice(data.get("psi_mode", "magnitude"), MODES, "psi_mode"),
-            psi_smooth=int(data.get("psi_smooth", 1)),
+            psi_smooth=_psi_smooth(data.get("psi_smooth", 1)),
         )
 
 
@@ -340,6 +340,15 @@ def _choice(value: Any, allowed: Sequence[str], name: str) -> str:
     if value not in allowed:
         raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
     return str(value)
+
+
+def _psi_smooth(value: Any) -> int:
+    """A stored smoothing window [samples]: an odd integer >= 1, as :func:`~editfollower.discourtesy.smooth_speed`
+    takes it (ValueError otherwise)."""
+    window = int(value)
+    if window != value or window < 1 or window % 2 == 0:
+        raise ValueError(f"psi_smooth must be an odd number of samples >= 1, got {value!r}")
+    return window
 
 
 def _psi_dt(value: Any) -> float | None:
