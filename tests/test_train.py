@@ -90,6 +90,15 @@ def test_comfort_gap_is_the_jerkiest_factors_excess_over_one_and_a_half_times_fa
     assert comfort_gap((0.5, 1.5), (0.6, 0.45)) == 0.0  # no factor 1 in the sweep
 
 
+def test_comfort_gap_judges_against_the_baseline_where_given_and_always_against_the_absolute_bound():
+    factors = (0.5, 1.0, 1.5)
+    jerky = (3.0, 2.4, 2.0)  # within 1.5x its own factor 1, but twice a 1.0 m/s^3 baseline and over 2.5 m/s^3
+    assert comfort_gap(factors, jerky, reference=1.0) == pytest.approx(3.0 / 1.5 - 1.0)
+    assert comfort_gap(factors, jerky) == pytest.approx(3.0 / 2.5 - 1.0)  # the ISO 15622 bound alone
+    assert comfort_gap(factors, (0.6, 0.2, 0.45), reference=0.5) == 0.0  # the baseline's allowance, not factor 1's
+    assert comfort_gap(factors, (3.0, float("nan"), 2.0)) == pytest.approx(0.2)  # the bound needs no factor 1
+
+
 def test_knob_shortfall_known_numbers():
     aims_met = {"sweep_spearman": 0.95, "wrong_way_fraction": 0.0, "behaved_ratio": 2.0}
     assert knob_shortfall(aims_met) == 0.0
@@ -598,5 +607,8 @@ def test_the_comfort_terms_add_their_weight_times_their_jerk_figure_to_the_total
     else:
         figure = mean_square_jerk(out.acceleration, mask, fhwa_windows.dt).mean()
     assert float(figure) > 0
-    assert float((losses[1].total - losses[0].total).detach()) == pytest.approx(4.0 * float(figure), rel=1e-4)
+    # the totals are float32 sums: their difference carries rounding of the order of eps x total
+    rounding = 4 * torch.finfo(torch.float32).eps * float(losses[1].total.detach().abs())
+    difference = float((losses[1].total - losses[0].total).detach())
+    assert difference == pytest.approx(4.0 * float(figure), rel=1e-4, abs=rounding)
     assert losses[1].spacing == losses[0].spacing and losses[1].knob == losses[0].knob

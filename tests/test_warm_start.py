@@ -8,10 +8,11 @@ import dataclasses
 import pytest
 import torch
 
-from editfollower.checkpoint import load_checkpoint
+from editfollower.checkpoint import load_checkpoint, read_payload
 from editfollower.errors import EditFollowerError
+from editfollower.metrics import baseline_rms_jerk
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
-from editfollower.train import TrainConfig, train
+from editfollower.train import TrainConfig, prepare_windows, train
 from editfollower.warm_start import warm_start
 from editfollower.windows import Normalization, make_windows
 from tests.ddp_worker import tiny_config, tiny_events, tiny_model
@@ -95,6 +96,12 @@ def test_training_warm_starts_from_the_baseline_file(tmp_path):
     assert TrainConfig.from_dict(stored.train_config) == config
     cold = train(tiny_model("lstm"), events, tmp_path / "cold", tiny_config(epochs=1), progress=False)
     assert edit.best_val != cold.best_val  # the start decides the numbers
+    # the comfort part of the selection judges a warm run against its baseline's jerk on the sweep windows
+    state = lambda run: read_payload(run / "last.pt")["extra"]["resume"]["state"]  # noqa: E731
+    sweep_windows = prepare_windows(events, config)[2]
+    expected = baseline_rms_jerk(load_checkpoint(base.checkpoint).model, sweep_windows)
+    assert state(tmp_path / "warm")["comfort_reference"] == pytest.approx(expected) and expected > 0
+    assert state(tmp_path / "cold")["comfort_reference"] is None
     with pytest.raises(EditFollowerError, match="a warm start is for Edit_ models"):
         train(tiny_model("lstm", edit=False), events, tmp_path / "b2", config, progress=False)
     with pytest.raises(EditFollowerError, match="trained on other events"):

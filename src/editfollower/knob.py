@@ -69,17 +69,22 @@ def knob_shortfall(summary: Mapping[str, float], metric: str | None = None) -> f
     return sum(knob_gaps(summary, metric).values())
 
 
-def comfort_gap(factors: Sequence[float], rms_jerk_per_factor: Sequence[float]) -> float:
-    """How far the jerkiest factor of a sweep exceeds :data:`COMFORT_JERK_RATIO_MAX` times the pooled RMS jerk at
-    factor 1, as a fraction of that allowance (0 within it, and 0 without a finite factor-1 figure). The comfort
-    aim is judged against the baseline, which training does not have; the model's own factor-1 rollout stands
-    in for it. factors, rms_jerk_per_factor: (K,) each, [m/s^3] for the second."""
+def comfort_gap(
+    factors: Sequence[float], rms_jerk_per_factor: Sequence[float], reference: float | None = None
+) -> float:
+    """How far the jerkiest factor of a sweep misses the comfort aims, as a fraction of the allowance: the larger
+    of its excess over :data:`COMFORT_JERK_RATIO_MAX` times ``reference`` and its excess over
+    :data:`COMFORT_RMS_JERK_MAX` (0 within both). ``reference`` is the baseline's pooled RMS jerk on the same
+    windows [m/s^3] where training has one (a warm start); otherwise the sweep's own factor 1 stands in for it,
+    and the relative part is 0 without a finite factor-1 figure. factors, rms_jerk_per_factor: (K,) each,
+    [m/s^3] for the second."""
     jerk = dict(zip((float(f) for f in factors), (float(j) for j in rms_jerk_per_factor), strict=True))
-    reference = jerk.get(1.0, math.nan)
     worst = max((j for j in jerk.values() if math.isfinite(j)), default=math.nan)
-    if not (math.isfinite(reference) and reference > 0 and math.isfinite(worst)):
+    if not math.isfinite(worst):
         return 0.0
-    return max(0.0, worst / (COMFORT_JERK_RATIO_MAX * reference) - 1.0)
+    base = jerk.get(1.0, math.nan) if reference is None else float(reference)
+    relative = max(0.0, worst / (COMFORT_JERK_RATIO_MAX * base) - 1.0) if math.isfinite(base) and base > 0 else 0.0
+    return max(relative, worst / COMFORT_RMS_JERK_MAX - 1.0)
 
 
 def knob_misses(

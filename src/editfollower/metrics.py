@@ -123,6 +123,24 @@ def accuracy_and_safety(
     }
 
 
+def pooled_rms(rms: np.ndarray) -> np.ndarray:
+    """Pool per-event RMS figures over events: (N, ...) -> (...), the root of the mean over events (NaN left out)
+    of the squares; NaN where no event is finite."""
+    square = np.asarray(rms, np.float64) ** 2
+    finite = np.isfinite(square)
+    count = finite.sum(axis=0)
+    total = np.where(finite, square, 0.0).sum(axis=0)
+    return np.sqrt(np.divide(total, count, out=np.full(total.shape, np.nan), where=count > 0))
+
+
+def baseline_rms_jerk(model: CarFollowingModel, windows: WindowBatch) -> float:
+    """A baseline's pooled RMS jerk on ``windows`` [m/s^3], pooled as a sweep pools each factor's
+    (:meth:`Sweep.rms_jerk_per_factor`), so that an ``Edit_`` model's sweep can be judged against it."""
+    r = run(model, windows, None)
+    per_window = torch.sqrt(mean_square_jerk(r.acceleration.double(), windows.mask, windows.dt)).numpy()
+    return float(pooled_rms(per_window))
+
+
 @dataclass(frozen=True)
 class Sweep:
     """Controllability sweep of one model over N events and K factors.
@@ -149,11 +167,7 @@ class Sweep:
     def rms_jerk_per_factor(self) -> np.ndarray:
         """(K,) pooled RMS jerk of each factor [m/s^3]: the root of the mean over events (NaN left out) of the
         per-event mean square jerk; NaN for a factor without a finite event."""
-        square = self.rms_jerk.astype(np.float64) ** 2
-        finite = np.isfinite(square)
-        count = finite.sum(axis=0)
-        total = np.where(finite, square, 0.0).sum(axis=0)
-        return np.sqrt(np.divide(total, count, out=np.full(total.shape, np.nan), where=count > 0))
+        return pooled_rms(self.rms_jerk)
 
     def summary(self) -> dict[str, float]:
         """The controllability figures of docs/design.md ("Controllability"), and comfort and safety at the worst

@@ -61,6 +61,8 @@ class TrainState:
         seconds: training wall time of the finished epochs [s], summed over resumes (rank 0's clock).
         world_size: processes of the last session (a resume under another world size trains on, with other
             per-rank request draws).
+        comfort_reference: the warm-start baseline's pooled RMS jerk on the validation sweep windows [m/s^3],
+            what the comfort part of the selection judges against; None without a warm start (rank 0's figure).
     """
 
     epoch: int = 0
@@ -71,6 +73,7 @@ class TrainState:
     log: list[dict[str, float]] = field(default_factory=list)
     seconds: float = 0.0
     world_size: int = 1
+    comfort_reference: float | None = None
 
 
 def write_log(path: Path, log: list[dict[str, float]]) -> None:

@@ -22,8 +22,9 @@ Selection (``selection="knob"``, the default): an ``Edit_`` model keeps the epoc
 times ``1 + SHORTFALL_WEIGHT * shortfall``, where the shortfall (:func:`~editfollower.knob.knob_shortfall`) says how
 far a controllability sweep of the validation windows around the config's anchor (every 1 s stride, not only each
 event's first window: a 9-event sweep flips with one event) misses the knob aims, plus how far its jerkiest
-factor exceeds the comfort aim (:func:`~editfollower.knob.comfort_gap`: at most 1.5 times the pooled RMS jerk
-at factor 1, which stands in for the baseline's). The validation loss alone
+factor exceeds the comfort aims (:func:`~editfollower.knob.comfort_gap`: at most 2.5 m/s^3, and at most 1.5 times
+the warm-start baseline's pooled RMS jerk on the same windows, or without a warm start the model's own at factor
+1, which stands in for it). The validation loss alone
 (``selection="loss"``, and always for baselines) is dominated by spacing and keeps early, half-controllable
 epochs; the shortfall inflates the loss rather than ranking first, so that a lucky early epoch that meets the
 aims on few windows does not win over better-trained ones. Early stopping counts epochs without improvement of
@@ -61,7 +62,7 @@ from editfollower.distributed import agree, broadcast_object, init_distributed, 
 from editfollower.errors import DataError, EditFollowerError
 from editfollower.knob import comfort_gap, knob_shortfall
 from editfollower.losses import ANCHORS, LossTerms, batch_loss, request_anchor
-from editfollower.metrics import sweep
+from editfollower.metrics import baseline_rms_jerk, sweep
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
 from editfollower.run_dir import TrainState, open_run, remove_stale_temporaries, write_log
 from editfollower.types import Event
@@ -299,10 +300,13 @@ def _read_baseline(config: TrainConfig, fingerprint: str) -> tuple[str, Any]:
         return "error", str(error)
 
 
-def validation_knob(model: CarFollowingModel, windows: WindowBatch, config: TrainConfig) -> dict[str, float]:
+def validation_knob(
+    model: CarFollowingModel, windows: WindowBatch, config: TrainConfig, comfort_reference: float | None = None
+) -> dict[str, float]:
     """The controllability sweep of a conditioned model on ``windows`` (psi = each window's anchor request, the one
     ``config.anchor`` trains with, times each factor): its Spearman, wrong-way fraction, behaved ratio and knob
-    shortfall, and its comfort shortfall (:func:`~editfollower.knob.comfort_gap`)."""
+    shortfall, and its comfort shortfall (:func:`~editfollower.knob.comfort_gap`, against ``comfort_reference``,
+    a baseline's pooled RMS jerk on ``windows`` [m/s^3], where given)."""
     metric = model.config.metric
     mode, smooth = config.courtesy_mode, config.smooth
     base = request_anchor(model, windows, config.anchor, mode, smooth)
@@ -313,7 +317,7 @@ def validation_knob(model: CarFollowingModel, windows: WindowBatch, config: Trai
         "wrong_way": figures["wrong_way_fraction"],
         "behaved_ratio": figures["behaved_ratio"],
         "knob_shortfall": knob_shortfall(figures, metric),
-        "comfort_shortfall": comfort_gap(summary.factors, summary.rms_jerk_per_factor()),
+        "comfort_shortfall": comfort_gap(summary.factors, summary.rms_jerk_per_factor(), comfort_reference),
     }
 
 
@@ -467,9 +471,11 @@ def _start_run(
     optimizer: torch.optim.Optimizer,
     config: TrainConfig,
     where: tuple[int, int, torch.device],
+    sweep_windows: WindowBatch,
 ) -> TrainState:
     """Open the run directory (rank 0 decides, every rank follows): a fresh run (warm-started from the baseline
-    if ``config.warm_start``) or the state of ``last.pt`` loaded into ``model`` and ``optimizer``."""
+    if ``config.warm_start``, whose RMS jerk on ``sweep_windows`` becomes the state's comfort reference) or the
+    state of ``last.pt`` loaded into ``model`` and ``optimizer``."""
     rank, world, device = where
     status, saved = open_run(out, resume, meta) if rank == 0 else (None, None)
     status, saved = broadcast_object((status, saved), world)
@@ -486,6 +492,8 @@ def _start_run(
         read, baseline = broadcast_object((read, baseline), world)
         if read == "error":
             raise EditFollowerError(baseline)
+        if rank == 0:
+            state.comfort_reference = baseline_rms_jerk(baseline, sweep_windows)
         warm_start(model, baseline.to(device))
         del baseline
     if rank == 0:
@@ -574,7 +582,7 @@ def train(
     last_path, best_path = out / "last.pt", out / "model.pt"
     meta = {"model_config": model_config.to_dict(), "train_config": config.to_dict(), "fingerprint": fingerprint}
 
-    state = _start_run(out, resume, meta, model, optimizer, config, (rank, world, device))
+    state = _start_run(out, resume, meta, model, optimizer, config, (rank, world, device), sweep_windows)
 
     core = model
     if world > 1:
@@ -595,7 +603,7 @@ def train(
         val_sums, val_count = _loss_sums(core, val_share, config)
         knob = dict.fromkeys(VALIDATION_KNOB_FIGURES, math.nan)
         if check_knob and rank == 0:  # every strided validation window at once; rank 0's figures decide for all
-            knob = validation_knob(core, sweep_windows, config)
+            knob = validation_knob(core, sweep_windows, config, state.comfort_reference)
         train_mean, val, knob, seconds = _epoch_means(
             sums, steps, val_sums, val_count, knob, time.perf_counter() - epoch_start, (rank, world, device)
         )
