@@ -37,6 +37,17 @@ CONFIGS = {
     "Edit_Transformer": ModelConfig(
         "transformer", conditioned=True, metric="speed", hidden=8, heads=2, decoder_layers=2
     ),
+    # relative: the step reads the psi begin derived from the history (the state's psi_input), not the request
+    "Edit_LSTM-relative": ModelConfig("lstm", conditioned=True, metric="headway", hidden=8, request="relative"),
+    "Edit_LSTM_IDM-step-relative": ModelConfig(
+        "lstm_idm", conditioned=True, metric="headway", hidden=8, request="relative"
+    ),
+    "Edit_LSTM_IDM-event-relative": ModelConfig(
+        "lstm_idm", conditioned=True, metric="headway", hidden=8, idm_per_step=False, request="relative"
+    ),
+    "Edit_Transformer-relative": ModelConfig(
+        "transformer", conditioned=True, metric="headway", hidden=8, heads=2, decoder_layers=2, request="relative"
+    ),
 }
 
 
@@ -109,6 +120,10 @@ def test_onnx_closed_loop_gives_torch_accelerations_at_every_step(name, windows,
         assert np.abs(got).max() <= ACCEL_LIMIT
         assert np.ptp(want) > 0.01  # a loop that actually moves, not a constant command
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+    step_uses_psi = config.conditioned and config.name != "idm" and config.idm_per_step  # else begin alone reads it
+    carried = step_uses_psi and config.request == "relative"
+    assert ("psi_input" in exported.state) == carried
+    assert ("psi" in exported.step_inputs) == (step_uses_psi and not carried)
 
 
 def test_metadata_names_model_knob_rate_and_graph_io(windows, ort, tmp_path):

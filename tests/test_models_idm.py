@@ -90,27 +90,26 @@ def test_relative_edit_idm_is_the_fitted_idm_at_the_observed_style_and_moves_eve
 
 def test_absolute_edit_idm_and_older_configs(population, normalization, tmp_path):
     events, windows = population
-    absolute = build_model(
-        ModelConfig("idm", conditioned=True, metric="headway", idm_request="absolute"), normalization
-    )
+    absolute = build_model(ModelConfig("idm", conditioned=True, metric="headway", request="absolute"), normalization)
     with torch.no_grad():
         absolute.slope[1] = -1.0
         median = normalization.psi_median["headway"]
         a = absolute.begin(windows.history, torch.full((len(windows),), median))
     assert torch.allclose(a.T, a.T[0].expand_as(a.T))  # one absolute request: one parameter set, whatever the history
     assert absolute.observed_psi(windows.history) is None
-    with pytest.raises(ValueError, match="idm_request must be one of relative, absolute"):
-        ModelConfig("idm", conditioned=True, metric="headway", idm_request="sideways")
+    with pytest.raises(ValueError, match="request must be one of relative, absolute"):
+        ModelConfig("idm", conditioned=True, metric="headway", request="sideways")
     stored = absolute.config.to_dict()
-    del stored["idm_request"]  # what an Edit_IDM checkpoint of before the option holds
-    assert ModelConfig.from_dict(stored).idm_request == "absolute"
-    assert ModelConfig.from_dict({"name": "idm"}).idm_request == "relative"  # plain IDM never reads it
+    del stored["request"]  # what an Edit_IDM checkpoint of before the option holds
+    assert ModelConfig.from_dict(stored).request == "absolute"
+    assert ModelConfig.from_dict({**stored, "idm_request": "relative"}).request == "relative"  # its earlier name
+    assert ModelConfig.from_dict({"name": "idm"}).request == "relative"  # plain IDM never reads it
     payload = checkpoint_payload(absolute, {}, dataset_fingerprint(events))
-    del payload["model_config"]["idm_request"]
+    del payload["model_config"]["request"]
     loaded = load_checkpoint(save_checkpoint(tmp_path / "old.pt", payload)).model
     with torch.no_grad():
         b = loaded.begin(windows.history, torch.full((len(windows),), median))
-    assert loaded.config.idm_request == "absolute" and torch.equal(a.T, b.T)
+    assert loaded.config.request == "absolute" and torch.equal(a.T, b.T)
 
 
 def test_gradients_reach_the_slopes_and_they_learn_at_the_idm_rate(population, normalization):

@@ -37,7 +37,10 @@ def windows() -> WindowBatch:
     return make_windows(events, stride_s=2.0)  # a few windows of 40 + 110 steps
 
 
-def _model(name: str, conditioned: bool, windows: WindowBatch, dtype: torch.dtype, **options) -> torch.nn.Module:
+def _model(name: str, conditioned: bool | str, windows: WindowBatch, dtype: torch.dtype, **options) -> torch.nn.Module:
+    """conditioned: False, True (the architecture's default request) or a request (``relative``, ``absolute``)."""
+    if isinstance(conditioned, str):
+        conditioned, options = True, {**options, "request": conditioned}
     config = ModelConfig(name=name, conditioned=conditioned, metric="speed" if conditioned else None, **options)
     torch.manual_seed(0)
     model = build_model(config, Normalization.fit(windows)).to(dtype)
@@ -83,7 +86,7 @@ def _assert_close(got: Rollout, want: Rollout, rtol: float, atol: float) -> None
 
 
 @pytest.mark.parametrize("name", MODELS)
-@pytest.mark.parametrize("conditioned", [False, True])
+@pytest.mark.parametrize("conditioned", [False, "absolute", "relative"])
 def test_rollout_equals_reference_with_gradients_float64(name, conditioned, windows):
     """The training path (autograd through the plain modules) is the reference loop: outputs and every gradient."""
     model = _model(name, conditioned, windows, torch.float64, hidden=8, heads=2)
@@ -155,7 +158,7 @@ def _guarded_model(name: str, conditioned: bool, windows: WindowBatch, dtype: to
 
 
 @pytest.mark.parametrize("name", ["lstm", "lstm_idm"])
-@pytest.mark.parametrize("conditioned", [False, True])
+@pytest.mark.parametrize("conditioned", [False, "absolute", "relative"])
 def test_inference_fast_path_equals_reference_float64_where_the_guards_act(name, conditioned, windows):
     guard = _guard_windows(windows)
     model = _guarded_model(name, conditioned, guard, torch.float64, hidden=8)
@@ -186,8 +189,8 @@ def _count_made(monkeypatch, cls: type) -> list:
     return made
 
 
-@pytest.mark.parametrize("conditioned", [False, True])
-@pytest.mark.parametrize("guarded", [False, True])
+@pytest.mark.parametrize("conditioned", [False, "absolute", "relative"])
+@pytest.mark.parametrize("guarded", [False, "absolute", "relative"])
 @pytest.mark.parametrize("cah", [False, True])
 def test_lstm_idm_training_fast_path_equals_reference_float64(conditioned, guarded, cah, windows, monkeypatch):
     """Per-step ``lstm_idm``'s training rollout (one autograd node, IDM derivatives by autograd through
@@ -284,7 +287,7 @@ def test_a_registered_training_rollout_runs_with_gradients_unless_switched_off(w
     assert calls == [accelerated, accelerated]
 
 
-@pytest.mark.parametrize("conditioned", [False, True])
+@pytest.mark.parametrize("conditioned", [False, "absolute", "relative"])
 def test_transformer_training_cache_equals_the_plain_cache_float64(conditioned, windows, monkeypatch):
     """The Transformer's training fast path (preallocated cache, hand-written attention backward) runs under
     rollout with gradients and gives the plain KVCache's outputs and gradients; switched off, the plain cache."""

@@ -50,6 +50,7 @@ def _add_criteria(parser: argparse.ArgumentParser) -> None:
 def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
     """The TrainConfig flags of ``train`` (``single``: with seeds, budget and resume) and ``benchmark``."""
     from editfollower.losses import ANCHORS
+    from editfollower.models.base import DEFAULT_REQUEST, REQUESTS
     from editfollower.train import SELECTIONS, TrainConfig
 
     d = TrainConfig()
@@ -103,6 +104,12 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
     g.add_argument("--hidden", type=int, help="hidden size / Transformer width [64]")
     g.add_argument(
         "--per-event", action="store_true", help="lstm_idm: one IDM parameter set per event (default: per step)"
+    )
+    g.add_argument(
+        "--request",
+        choices=REQUESTS,
+        help="Edit_ models: the network reads the request relative to the style the history shows, or absolute "
+        f"[per architecture: {', '.join(f'{k} {v}' for k, v in DEFAULT_REQUEST.items())}]",
     )
     g.add_argument(
         "--cah",

@@ -383,6 +383,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     options: dict[str, Any] = {"idm_per_step": not args.per_event, "cah": args.cah}
     if args.hidden is not None:
         options["hidden"] = args.hidden
+    if args.request is not None:
+        options["request"] = args.request
     conditioned = courtesy != "none"
     model_config = ModelConfig(args.model, conditioned=conditioned, metric=courtesy if conditioned else None, **options)
     config = train_config_from_args(args)
@@ -440,6 +442,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     options: dict[str, Any] = {}
     if args.hidden is not None:
         options["hidden"] = args.hidden
+    if args.request is not None:
+        options["request"] = args.request
     if args.per_event:
         options["idm_per_step"] = False
     if args.cah:

@@ -164,28 +164,37 @@ class _Graph(nn.Module):
         self.model = model
 
     def psi(self, args: Sequence[Tensor]) -> Tensor | None:
-        """The trailing psi input of an Edit_ graph, or None."""
+        """The trailing psi input of an Edit_ graph, or None: a begin graph's request, a step graph's request or
+        (:func:`_carries_psi`) the state's ``psi_input``."""
         return args[-1] if self.model.config.conditioned else None
+
+    def read_psi(self, history: Tensor, args: Sequence[Tensor]) -> Tensor | None:
+        """A begin graph's psi as the network reads it (:meth:`CarFollowingModel.request_input`)."""
+        return self.model.request_input(history, self.psi(args))
+
+    def carry(self, outputs: tuple[Tensor, ...], psi: Tensor | None) -> tuple[Tensor, ...]:
+        """Begin and step outputs, with the psi the network reads appended where the state carries it."""
+        return (*outputs, psi) if _carries_psi(self.model) else outputs
 
 
 class _LSTMBegin(_Graph):
     def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        m = self.model
-        return encode(m.encoder, m.inputs(history, self.psi(psi)))
+        m, psi_ = self.model, self.read_psi(history, psi)
+        return self.carry(encode(m.encoder, m.inputs(history, psi_)), psi_)
 
 
 class _LSTMStep(_Graph):
     def forward(self, observation: Tensor, h: Tensor, c: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
         command, (h, c, _) = self.model.step((h, c, self.psi(psi)), observation)  # LSTMFollower.step: plain ops
-        return _bounded(command), h, c
+        return self.carry((_bounded(command), h, c), self.psi(psi))
 
 
 class _LSTMIDMBegin(_Graph):
     def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        m, psi_ = self.model, self.psi(psi)
+        m, psi_ = self.model, self.read_psi(history, psi)
         h, c = encode(m.encoder, m.inputs(history, psi_))
         if m.decoder is not None:
-            return h, c
+            return self.carry((h, c), psi_)
         p = IDMParams.from_raw(m.raw_params(h, psi_))
         return (torch.stack([p.v0, p.T, p.a, p.b, p.delta, p.s0], dim=-1),)
 
@@ -199,7 +208,7 @@ class _LSTMIDMStep(_Graph):
             return _bounded(command), params
         h, c, *psi = state
         command, (h, c, _, _) = m.step((h, c, self.psi(psi), None), observation)  # LSTMIDMFollower.step
-        return _bounded(command), h, c
+        return self.carry((_bounded(command), h, c), self.psi(psi))
 
 
 class _IDMBegin(_Graph):
@@ -237,8 +246,8 @@ class _TransformerBegin(_Graph):
         self.max_steps = max_steps
 
     def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        m = self.model
-        x = m.embed_history(m.inputs(history, self.psi(psi))) + m.positions[: history.shape[1]]
+        m, psi_ = self.model, self.read_psi(history, psi)
+        x = m.embed_history(m.inputs(history, psi_)) + m.positions[: history.shape[1]]
         for layer in m.encoder.layers:
             x = _encoder_layer(layer, x)
         memory = m.encoder_norm(x)  # (B, H, D)
@@ -249,7 +258,7 @@ class _TransformerBegin(_Graph):
             size = (1, layer.heads, self.max_steps, k.shape[-1])
             empty = [torch.zeros_like(history[:, 0, :1]).unsqueeze(-1).unsqueeze(-1).repeat(size) for _ in "kv"]
             state += [*empty, k, v]
-        return tuple(state)
+        return self.carry(tuple(state), psi_)
 
 
 class SlotCache:
@@ -305,11 +314,18 @@ class _TransformerStep(_Graph):
         # past the capacity the token has no slot: NaN, not a silently wrong command
         command = torch.where(slot < capacity, _bounded(command), torch.full_like(command, math.nan))
         next_state = [t for cache in caches for t in (cache.k, cache.v, cache.memory_k, cache.memory_v)]
-        return (command, slot + 1, *next_state)
+        return self.carry((command, slot + 1, *next_state), self.psi(rest))
 
 
 def _graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Graph, _Graph, list[str]]:
-    """(begin graph, step graph, state names) of ``model``."""
+    """(begin graph, step graph, state names) of ``model``; a relative model's step reads its psi from the state
+    (:func:`_carries_psi`), its last entry ``psi_input``."""
+    begin, step, state = _architecture_graphs(model, max_steps)
+    return begin, step, [*state, "psi_input"] if _carries_psi(model) else state
+
+
+def _architecture_graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Graph, _Graph, list[str]]:
+    """(begin graph, step graph, state names without ``psi_input``) of ``model``."""
     if isinstance(model, LSTMFollower):
         return _LSTMBegin(model), _LSTMStep(model), ["h", "c"]
     if isinstance(model, LSTMIDMFollower):
@@ -325,11 +341,22 @@ def _graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Graph, _Graph, l
     raise EditFollowerError(f"ONNX export does not know the model class {type(model).__name__}")
 
 
-def _step_reads_psi(model: CarFollowingModel) -> bool:
-    """Whether an Edit_ model's step takes psi (Edit_IDM's and per-event lstm_idm's psi act in begin only)."""
+def _step_uses_psi(model: CarFollowingModel) -> bool:
+    """Whether an Edit_ model's step reads psi (Edit_IDM's and per-event lstm_idm's psi act in begin only)."""
     if not model.config.conditioned or isinstance(model, IDMFollower):
         return False
     return not (isinstance(model, LSTMIDMFollower) and model.decoder is None)
+
+
+def _carries_psi(model: CarFollowingModel) -> bool:
+    """Whether the psi a step reads travels in the state (``psi_input``, from begin): a relative model's network
+    reads the request's departure from the style of the history, which only begin sees."""
+    return _step_uses_psi(model) and model.config.request == "relative"
+
+
+def _step_reads_psi(model: CarFollowingModel) -> bool:
+    """Whether the step graph takes the request ``psi`` as an input (an absolute model whose step uses it)."""
+    return _step_uses_psi(model) and not _carries_psi(model)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -92,7 +92,7 @@ class LSTMInference:
 
     def __init__(self, model: LSTMFollower, history: Tensor, psi: Tensor | None) -> None:
         """history (B, H, 4) raw, psi (B,) raw (None: baseline)."""
-        h, c, _ = model.begin(history, psi)  # the model's own encoder
+        h, c, psi = model.begin(history, psi)  # the model's own encoder, and the psi its network reads
         first, last = model.head[0], model.head[2]
         self.cell = InferenceCell(cell_weights(model.decoder), h, c, _psi_input(model, psi))
         self.mean, self.std = model.state_mean, model.state_std

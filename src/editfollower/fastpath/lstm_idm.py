@@ -269,6 +269,7 @@ def lstm_idm_rollout(
     data_grad = history.requires_grad or leader_speed.requires_grad or (psi is not None and psi.requires_grad)
     if model.decoder is None or data_grad:
         return None
+    psi = model.request_input(history, psi)  # as LSTMIDMFollower.begin: the psi the network reads
     h, c = encode(model.encoder, model.inputs(history, psi))  # the model's own encoder, under autograd
     z = None
     if model.config.conditioned:
@@ -286,7 +287,7 @@ class LSTMIDMInference:
 
     def __init__(self, model: LSTMIDMFollower, history: Tensor, psi: Tensor | None) -> None:
         """history (B, H, 4) raw, psi (B,) raw (None: baseline)."""
-        h, c, _, _ = model.begin(history, psi)  # the model's own encoder
+        h, c, psi, _ = model.begin(history, psi)  # the model's own encoder, and the psi its network reads
         self.z = model.standardize_psi(psi) if model.config.conditioned else None  # (B,) or None
         self.cell = InferenceCell(cell_weights(model.decoder), h, c, self.z)
         self.mean, self.std = model.state_mean, model.state_std

@@ -24,10 +24,17 @@ from editfollower.windows import Normalization
 ARCHITECTURE_OPTIONS: dict[str, tuple[str, ...]] = {
     "idm_per_step": ("lstm_idm",),
     "cah": ("idm", "lstm_idm"),
-    "idm_request": ("idm",),
 }
-#: How Edit_IDM's parameters follow a request (:attr:`ModelConfig.idm_request`).
-IDM_REQUESTS: tuple[str, ...] = ("relative", "absolute")
+#: How an Edit_ model reads a request (:attr:`ModelConfig.request`).
+REQUESTS: tuple[str, ...] = ("relative", "absolute")
+#: The request an architecture's Edit_ model reads unless told otherwise: relative where it was measured to pay
+#: (docs/results.md: Edit_IDM, "Edit_IDM relative to the observed style").
+DEFAULT_REQUEST: dict[str, str] = {
+    "idm": "relative",
+    "lstm": "absolute",
+    "lstm_idm": "absolute",
+    "transformer": "absolute",
+}
 
 
 @dataclass(frozen=True)
@@ -37,7 +44,7 @@ class ModelConfig:
     Attributes:
         name: registry key (``lstm``, ``lstm_idm``, ``transformer``, ``idm``).
         conditioned: True for the ``Edit_`` variant (psi as input and a courtesy loss; for ``idm``, Edit_IDM:
-            the six parameters affine in the standardized request, see ``idm_request``).
+            the six parameters affine in the standardized request, see ``request``).
         metric: the psi metric a conditioned model obeys (``speed``, ``acceleration``, ``jerk``, ``headway``).
         hidden: LSTM hidden size / Transformer width.
         layers: encoder layers.
@@ -56,9 +63,11 @@ class ModelConfig:
             constant-acceleration heuristic (:data:`~editfollower.physics.COOLNESS`), instead of the paper's
             plain IDM (the default), so that a gap below the desired one is opened by easing off rather than by
             braking hard (figures: docs/results.md).
-        idm_request: Edit_IDM only: its parameters follow the request relative to the style its history shows
-            (``relative``, the default: at the driver's own observed psi it is the fitted IDM) or the absolute
-            request (``absolute``, the earlier map; a stored config without this field loads so).
+        request: how an ``Edit_`` model reads its request: ``relative`` to the style its history shows (the
+            network, or Edit_IDM's parameter map, sees ``z(psi) - z(psi_observed)``, see
+            :meth:`CarFollowingModel.request_z`: asked for the driver's own style, it sees 0 whatever that style
+            is) or ``absolute`` (it sees ``z(psi)``). None: the architecture's :data:`DEFAULT_REQUEST`. A stored
+            ``Edit_`` config without the field (older than it) loads as ``absolute``.
     """
 
     name: str
@@ -72,13 +81,15 @@ class ModelConfig:
     dropout: float = 0.0
     psi_scale: str = "log"
     cah: bool = False
-    idm_request: str = "relative"
+    request: str | None = None
 
     def __post_init__(self) -> None:
         if self.psi_scale not in ("log", "linear"):
             raise ValueError(f"psi_scale must be 'log' or 'linear', got {self.psi_scale!r}")
-        if self.idm_request not in IDM_REQUESTS:
-            raise ValueError(f"idm_request must be one of {', '.join(IDM_REQUESTS)}, got {self.idm_request!r}")
+        if self.request is None or not self.conditioned:  # a baseline reads no request: one canonical value
+            object.__setattr__(self, "request", DEFAULT_REQUEST.get(self.name, "absolute"))
+        if self.request not in REQUESTS:
+            raise ValueError(f"request must be one of {', '.join(REQUESTS)}, got {self.request!r}")
         if self.conditioned and self.metric not in METRICS:
             raise ValueError(f"an Edit_ model needs a psi metric, one of {', '.join(METRICS)}; got {self.metric!r}")
         if not self.conditioned and self.metric is not None:
@@ -102,11 +113,14 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Inverse of :meth:`to_dict`; a stored Edit_IDM config without ``idm_request`` (older than it) loads as
-        ``absolute``, the mapping it was trained with. TypeError or ValueError if malformed."""
+        """Inverse of :meth:`to_dict`. A stored ``Edit_`` config without ``request`` (older than it) loads as
+        ``absolute``, what it was trained with; Edit_IDM's earlier name of the field, ``idm_request``, is read as
+        ``request``. TypeError or ValueError if malformed."""
         data = dict(data)
-        if data.get("name") == "idm" and data.get("conditioned") and "idm_request" not in data:
-            data["idm_request"] = "absolute"
+        if "idm_request" in data:
+            data.setdefault("request", data.pop("idm_request"))
+        elif data.get("conditioned") and "request" not in data:
+            data["request"] = "absolute"
         return cls(**data)
 
 
@@ -160,6 +174,35 @@ class CarFollowingModel(nn.Module):
         if self.config.psi_scale == "log":
             psi = torch.log(psi.clamp_min(1e-6))
         return (psi - self.psi_mean) / self.psi_std
+
+    def unstandardize_psi(self, z: Tensor) -> Tensor:
+        """Inverse of :meth:`standardize_psi`: standardized (log) psi -> raw psi."""
+        psi = z * self.psi_std + self.psi_mean
+        return torch.exp(psi) if self.config.psi_scale == "log" else psi
+
+    def observed_psi(self, history: Tensor) -> Tensor | None:
+        """(B,) raw psi that the history (B, H, 4) raw shows, in ``history``'s dtype
+        (:meth:`~editfollower.windows.Normalization.observed_psi`, the leak-free anchor), for an ``Edit_`` model
+        that reads its request relative to it; None otherwise."""
+        if not self.config.conditioned or self.config.request != "relative":
+            return None
+        return self.normalization.observed_psi(history, self.config.metric)
+
+    def request_z(self, psi: Tensor, observed: Tensor | None) -> Tensor:
+        """What a request means to the model, standardized: ``z(psi)`` (B,) for raw requests ``psi`` (B,), less
+        ``z(observed)`` where the raw observed psi ``observed`` (B,) is given (a relative model)."""
+        z = self.standardize_psi(psi)
+        return z if observed is None else z - self.standardize_psi(observed.to(psi.dtype))
+
+    def request_input(self, history: Tensor, psi: Tensor | None) -> Tensor | None:
+        """The raw psi (B,) a network reads for the raw requests ``psi`` (B,) after the history (B, H, 4) raw:
+        ``psi`` itself for an absolute model; for a relative one the psi whose standardized value is
+        :meth:`request_z`, so that every later use of it (inputs, heads, fast paths, export) sees the request's
+        departure from the observed style. None for a baseline."""
+        if psi is None:
+            return None
+        observed = self.observed_psi(history)
+        return psi if observed is None else self.unstandardize_psi(self.request_z(psi, observed))
 
     def parameter_groups(self, lr: float) -> list[dict[str, Any]]:
         """Optimizer parameter groups; by default one group at ``lr``."""

@@ -13,7 +13,7 @@ asking one who keeps 1 s for 0.5 s.
 Why relative: one map from the absolute request to six parameters is shared by the fit at factor 1 (across
 events, through each history's psi, a noisy estimate of the horizon's style) and by the knob (within an event),
 and the two pull its slope apart: a wide knob then costs accuracy at factor 1 (figures: docs/results.md).
-``idm_request="absolute"`` keeps that earlier map, ``raw0 + w z(psi)`` (a stored Edit_IDM config older than the
+``request="absolute"`` keeps that earlier map, ``raw0 + w z(psi)`` (a stored Edit_IDM config older than the
 option loads with it).
 
 ``w`` starts at zero, so an untrained Edit_IDM is IDM at every request, and the fit alone finds how the parameters
@@ -54,30 +54,21 @@ class IDMFollower(CarFollowingModel):
 
     def raw_params(self, psi: Tensor | None = None, observed: Tensor | None = None) -> Tensor:
         """Unsquashed parameters, ordered as IDM_BOUNDS: (6,) for IDM (``psi`` unused); (B, 6) for Edit_IDM at raw
-        requests ``psi`` (B,), relative to the raw observed psi ``observed`` (B,) (``idm_request="relative"``, which
-        needs it) or absolute."""
+        requests ``psi`` (B,), relative to the raw observed psi ``observed`` (B,) (``request="relative"``, which
+        needs it) or absolute (:meth:`~editfollower.models.base.CarFollowingModel.request_z`)."""
         if self.slope is None:
             return self.raw
         if psi is None:
             raise ValueError(f"{self.config.display_name} needs a requested psi")
-        z = self.standardize_psi(psi)
-        if self.config.idm_request == "relative":
-            if observed is None:
-                raise ValueError(f"{self.config.display_name} needs the psi its history shows")
-            z = z - self.standardize_psi(observed)
+        if self.config.request == "relative" and observed is None:
+            raise ValueError(f"{self.config.display_name} needs the psi its history shows")
+        z = self.request_z(psi, observed if self.config.request == "relative" else None)
         return self.raw + z.to(self.raw.dtype).unsqueeze(-1) * self.slope  # (B, 6)
 
     def params(self, psi: Tensor | None = None, observed: Tensor | None = None) -> IDMParams:
         """The fitted parameters in physical units: scalars for IDM, (B,) each for Edit_IDM at requests ``psi``
         (B,) raw, relative to the observed psi ``observed`` (B,) raw (:meth:`raw_params`)."""
         return IDMParams.from_raw(self.raw_params(psi, observed))
-
-    def observed_psi(self, history: Tensor) -> Tensor | None:
-        """(B,) raw psi that the history (B, H, 4) raw shows, in ``history``'s dtype, for a relative Edit_IDM; None
-        otherwise (IDM and the absolute map do not read the history)."""
-        if self.slope is None or self.config.idm_request != "relative":
-            return None
-        return self.normalization.observed_psi(history, self.config.metric)
 
     def parameter_groups(self, lr: float) -> list[dict[str, Any]]:
         """One group: the raw parameters (and Edit_IDM's slopes) at ``IDM_LR_MULTIPLIER`` x ``lr``."""
@@ -108,7 +99,7 @@ class IDMFollower(CarFollowingModel):
                 return {k: float(v) for k, v in self.params().as_dict().items()}
             median = self.normalization.psi_median[self.config.metric]
             requests = torch.tensor([f * median for f in DESCRIBE_FACTORS], dtype=self.raw.dtype)
-            observed = torch.full_like(requests, median) if self.config.idm_request == "relative" else None
+            observed = torch.full_like(requests, median) if self.config.request == "relative" else None
             at_requests = self.params(requests, observed).as_dict()
             out = {"psi_median": median}
             for i, name in enumerate(IDM_BOUNDS):

@@ -48,7 +48,9 @@ class LSTMFollower(CarFollowingModel):
         self.head = nn.Sequential(nn.Linear(hidden + self.n_inputs, hidden), nn.Tanh(), nn.Linear(hidden, 1))
 
     def begin(self, history: Tensor, psi: Tensor | None) -> Any:
-        """history (B, H, 4) raw, psi (B,) raw -> (h (B, hidden), c (B, hidden), psi)."""
+        """history (B, H, 4) raw, psi (B,) raw -> (h (B, hidden), c (B, hidden), the psi the network reads
+        (:meth:`request_input`))."""
+        psi = self.request_input(history, psi)
         h, c = encode(self.encoder, self.inputs(history, psi))
         return h, c, psi
 

@@ -61,7 +61,9 @@ class LSTMIDMFollower(CarFollowingModel):
         return self.param_head(features) + z * self.slope_head(features)
 
     def begin(self, history: Tensor, psi: Tensor | None) -> Any:
-        """history (B, H, 4) raw, psi (B,) raw -> (h, c (B, hidden), psi, IDMParams of (B,) tensors per event)."""
+        """history (B, H, 4) raw, psi (B,) raw -> (h, c (B, hidden), the psi the network reads
+        (:meth:`request_input`), IDMParams of (B,) tensors per event)."""
+        psi = self.request_input(history, psi)
         h, c = encode(self.encoder, self.inputs(history, psi))
         return h, c, psi, IDMParams.from_raw(self.raw_params(h, psi))
 

@@ -128,7 +128,8 @@ class TransformerFollower(CarFollowingModel):
 
     def begin(self, history: Tensor, psi: Tensor | None, cache: Callable[[Tensor, Tensor], Cache] = KVCache) -> Any:
         """Encode the history (B, H, 4) raw; the state: each layer's ``cache`` (:class:`KVCache`, or a fast
-        path's), the next token's position and psi (B,) raw."""
+        path's), the next token's position and the psi (B,) raw the network reads (:meth:`request_input`)."""
+        psi = self.request_input(history, psi)
         n = history.shape[1]
         x = self.embed_history(self.inputs(history, psi)) + self.positions[:n]
         memory = self.encoder_norm(self.encoder(x))  # (B, H, D)
