@@ -246,3 +246,12 @@ def test_anchor_flag_reaches_the_train_config():
     assert train_config_from_args(parser.parse_args([*train, "--warm-start", "b.pt"])).warm_start == "b.pt"
     bench = parser.parse_args(["benchmark", "b", "--out", "x", "--warm-start"])
     assert bench.warm_start_runs and train_config_from_args(bench).warm_start is None
+    assert train_config_from_args(bench).knob_only is False
+    assert train_config_from_args(parser.parse_args([*train, "--warm-start", "b.pt", "--knob-only"])).knob_only
+
+
+def test_benchmark_knob_only_needs_a_warm_start(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert main(["benchmark", "bundled", "--out", str(out), "--models", "lstm", "--knob-only", "-q"]) == 2
+    assert "--knob-only trains the psi weights of a warm start: give --warm-start too" in capsys.readouterr().err
+    assert not out.exists()  # refused before anything is written

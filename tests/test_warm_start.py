@@ -13,7 +13,7 @@ from editfollower.errors import EditFollowerError
 from editfollower.metrics import baseline_rms_jerk
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
 from editfollower.train import TrainConfig, prepare_windows, train
-from editfollower.warm_start import warm_start
+from editfollower.warm_start import psi_weight_masks, warm_start
 from editfollower.windows import Normalization, make_windows
 from tests.ddp_worker import tiny_config, tiny_events, tiny_model
 
@@ -110,3 +110,37 @@ def test_training_warm_starts_from_the_baseline_file(tmp_path):
     with pytest.raises(EditFollowerError, match="cannot warm-start"):
         missing = dataclasses.replace(config, warm_start=str(tmp_path / "none.pt"))
         train(tiny_model("lstm"), events, tmp_path / "missing", missing, progress=False)
+
+
+def test_knob_only_training_moves_the_psi_weights_alone_and_a_relative_model_drives_as_its_baseline_at_factor_1(
+    tmp_path,
+):
+    events = tiny_events(n_events=12, n_samples=40)
+    base = train(tiny_model("lstm", edit=False), events, tmp_path / "base", tiny_config(epochs=1), progress=False)
+    config = tiny_config(epochs=2, warm_start=str(base.checkpoint), knob_only=True)
+    relative = dataclasses.replace(tiny_model("lstm"), request="relative")
+    edit = train(relative, events, tmp_path / "knob", config, progress=False)
+    baseline, model = load_checkpoint(base.checkpoint).model, load_checkpoint(edit.checkpoint).model
+    masks = psi_weight_masks(model)
+    assert {name for name, mask in masks.items() if mask.any()} == {
+        "encoder.weight_ih_l0",
+        "decoder.weight_ih",
+        "head.0.weight",
+    }
+    source = baseline.state_dict()
+    for name, tensor in model.named_parameters():
+        if masks[name].any():  # the psi input column, learned from zero
+            assert torch.equal(tensor[:, :-1], source[name]) and tensor[:, -1].abs().max() > 0, name
+        else:
+            assert torch.equal(tensor, source[name]), name
+    windows = prepare_windows(events, config)[1]
+    observed = model.observed_psi(windows.history)
+    with torch.no_grad():
+        own = model(windows.history, windows.leader_speed, windows.dt, observed)
+        want = baseline(windows.history, windows.leader_speed, windows.dt)
+        other = model(windows.history, windows.leader_speed, windows.dt, 1.5 * observed)
+    torch.testing.assert_close(own.acceleration, want.acceleration, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(other.acceleration, want.acceleration)  # the knob is what training added
+    assert TrainConfig.from_dict({k: v for k, v in config.to_dict().items() if k != "knob_only"}).knob_only is False
+    with pytest.raises(EditFollowerError, match="knob_only trains the psi weights of a warm start"):
+        train(relative, events, tmp_path / "cold", tiny_config(epochs=1, knob_only=True), progress=False)

@@ -99,6 +99,13 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
             metavar="MODEL_PT",
             help="Edit_ only: start from this trained baseline (same model, events, split, --max-windows) [none]",
         )
+    g.add_argument(
+        "--knob-only",
+        action="store_true",
+        default=None,
+        help="with a warm start: only the psi weights learn, the baseline's stay (with --request relative the "
+        "model drives as its baseline at factor 1) [off]",
+    )
     g.add_argument("--max-windows", type=int, help="cap on training windows, for quick runs [all]")
     g.add_argument("--device", help=f"cpu, cuda or cuda:N [{d.device}]")
     g.add_argument("--hidden", type=int, help="hidden size / Transformer width [64]")

@@ -348,6 +348,7 @@ def train_config_from_args(args: argparse.Namespace, **fixed: Any):
         "rank_weight",
         "comfort_weight",
         "jerk_weight",
+        "knob_only",
         "seed",
         "split_seed",
         "budget_minutes",
@@ -449,6 +450,8 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     if args.cah:
         options["cah"] = True
     config = train_config_from_args(args, budget_minutes=None)
+    if config.knob_only and not args.warm_start_runs:
+        raise EditFollowerError("--knob-only trains the psi weights of a warm start: give --warm-start too")
     shard = _shard(args.shard) if args.shard else None
     events = _read_store(args.events)
     run_benchmark(

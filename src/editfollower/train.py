@@ -66,7 +66,7 @@ from editfollower.metrics import baseline_rms_jerk, sweep
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
 from editfollower.run_dir import TrainState, open_run, remove_stale_temporaries, write_log
 from editfollower.types import Event
-from editfollower.warm_start import load_baseline, warm_start
+from editfollower.warm_start import load_baseline, train_knob_only, warm_start
 from editfollower.windows import HISTORY_S, HORIZON_S, HZ, Normalization, WindowBatch, make_windows
 
 #: The loss terms of :class:`~editfollower.losses.LossTerms`, in a fixed order for reductions across ranks.
@@ -109,7 +109,9 @@ class TrainConfig:
         comfort_weight: weight of the knob settings' comfort term (:func:`~editfollower.losses.jerk_excess`:
         an extra request's rollout at most ``knob.COMFORT_JERK_RATIO_MAX`` times as jerky as its factor-1
         rollout; 0 = off). jerk_weight: weight of the mean square jerk of every rollout of an ``Edit_`` model's
-        batch (:func:`~editfollower.physics.mean_square_jerk`, [m^2/s^6]; 0 = off).
+        batch (:func:`~editfollower.physics.mean_square_jerk`, [m^2/s^6]; 0 = off). knob_only: with
+        ``warm_start`` only: only the psi weights learn (:func:`~editfollower.warm_start.train_knob_only`), so a
+        relative model drives exactly as its baseline at factor 1.
     """
 
     epochs: int = 30
@@ -138,6 +140,7 @@ class TrainConfig:
     warm_start: str | None = None
     comfort_weight: float = 0.0
     jerk_weight: float = 0.0
+    knob_only: bool = False
 
     #: Settings that only an ``Edit_`` model's training reads (a baseline's loss has no psi, and it always keeps
     #: the epoch of lowest validation loss).
@@ -152,6 +155,7 @@ class TrainConfig:
         "warm_start",
         "comfort_weight",
         "jerk_weight",
+        "knob_only",
     )
 
     def to_dict(self) -> dict[str, Any]:
@@ -169,6 +173,7 @@ class TrainConfig:
         data.setdefault("warm_start", None)
         data.setdefault("comfort_weight", 0.0)  # a dict from before the comfort terms trained without them
         data.setdefault("jerk_weight", 0.0)
+        data.setdefault("knob_only", False)
         if "request_range" in data:
             data["request_range"] = tuple(data["request_range"])
         return cls(**data)
@@ -570,6 +575,8 @@ def train(
         raise EditFollowerError(f"unknown psi anchor {config.anchor!r}; choose one of {', '.join(ANCHORS)}")
     if config.warm_start is not None and not model_config.conditioned:
         raise EditFollowerError("a warm start is for Edit_ models (a baseline starts afresh)")
+    if config.knob_only and model_config.conditioned and config.warm_start is None:
+        raise EditFollowerError("knob_only trains the psi weights of a warm start: give warm_start too")
     out = Path(out)
     device = resolve_device(config.device)
     rank, world, device = init_distributed(device)
@@ -583,6 +590,8 @@ def train(
     meta = {"model_config": model_config.to_dict(), "train_config": config.to_dict(), "fingerprint": fingerprint}
 
     state = _start_run(out, resume, meta, model, optimizer, config, (rank, world, device), sweep_windows)
+    if config.knob_only and model_config.conditioned:
+        train_knob_only(model)
 
     core = model
     if world > 1:

@@ -8,17 +8,24 @@ input embeddings, the LSTM_IDM trunk. The tensors a baseline lacks (Edit_IDM's `
 ``slope_head``) multiply the request. Copying the baseline's tensors and columns and zeroing the psi column and
 the psi-only tensors therefore gives a model that ignores the request and drives as the baseline does; training
 then only has to learn the knob (with ``anchor="history"`` the factor-1 request carries the baseline's loss).
+
+:func:`train_knob_only` goes one step further: only those psi weights learn (:func:`psi_weight_masks`), the
+baseline's stay as they were. A relative model (``ModelConfig.request="relative"``) asked for the driver's own
+style reads a psi input of 0, which every psi weight multiplies: at factor 1 it then drives exactly as its
+baseline, and the knob is all that training adds.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 from editfollower.checkpoint import load_checkpoint
 from editfollower.errors import EditFollowerError
-from editfollower.models import CarFollowingModel
+from editfollower.models import CarFollowingModel, build_model
 
 #: ModelConfig fields that decide the shapes of a model's tensors: a baseline must share them.
 SHAPE_FIELDS = ("name", "hidden", "layers", "decoder_layers", "heads", "idm_per_step")
@@ -96,3 +103,33 @@ def load_baseline(path: str | Path, fingerprint: str) -> CarFollowingModel:
     if baseline.fingerprint != fingerprint:
         raise EditFollowerError(f"cannot warm-start from {path}: it was trained on other events")
     return baseline.model
+
+
+def psi_weight_masks(model: CarFollowingModel) -> dict[str, Tensor]:
+    """Per parameter of the ``Edit_`` ``model``, a mask of its shape: 1 on the psi weights (a tensor its
+    architecture's baseline lacks, or the last, psi input, column of one that has one more column than the
+    baseline's), 0 on the weights a baseline has too (what :func:`warm_start` copies)."""
+    baseline_config = dataclasses.replace(model.config, conditioned=False, metric=None)
+    baseline = dict(build_model(baseline_config, model.normalization).named_parameters())
+    masks = {}
+    for name, parameter in model.named_parameters():
+        mask = torch.zeros_like(parameter)
+        if name not in baseline:
+            mask.fill_(1.0)
+        elif baseline[name].shape != parameter.shape:
+            mask[:, -1] = 1.0
+        masks[name] = mask
+    return masks
+
+
+def train_knob_only(model: CarFollowingModel) -> None:
+    """Let only the psi weights of the ``Edit_`` ``model`` learn (:func:`psi_weight_masks`), in place: a tensor
+    without one stops requiring a gradient; in one with a psi column every other gradient entry is zeroed as it is
+    computed, so Adam, whose moments of those entries stay 0, never moves them."""
+    masks = psi_weight_masks(model)
+    for name, parameter in model.named_parameters():
+        mask = masks[name]
+        if not bool(mask.any()):
+            parameter.requires_grad_(False)
+        elif not bool(mask.all()):
+            parameter.register_hook(lambda grad, mask=mask: grad * mask.to(grad.dtype))
