@@ -582,6 +582,7 @@ def test_the_comfort_terms_add_their_weight_times_their_jerk_figure_to_the_total
     """comfort_weight: E x the extras' jerk excess over their factor-1 rollout; jerk_weight: the mean square jerk
     of every rollout, factor 1 and extras alike. Neither changes the rollouts or the other terms."""
     config = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8)
+    torch.manual_seed(1)  # an initialisation whose extras are jerkier than 1.5x factor 1, whatever ran before
     model = build_model(config, Normalization.fit(fhwa_windows))
     extra = 2
     losses = [

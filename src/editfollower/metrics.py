@@ -133,12 +133,15 @@ def pooled_rms(rms: np.ndarray) -> np.ndarray:
     return np.sqrt(np.divide(total, count, out=np.full(total.shape, np.nan), where=count > 0))
 
 
+def window_rms_jerk(rollout: Rollout, windows: WindowBatch) -> np.ndarray:
+    """(N,) RMS jerk of each window's rollout [m/s^3] (:func:`~editfollower.physics.mean_square_jerk`)."""
+    return torch.sqrt(mean_square_jerk(rollout.acceleration.double(), windows.mask, windows.dt)).numpy()
+
+
 def baseline_rms_jerk(model: CarFollowingModel, windows: WindowBatch) -> float:
     """A baseline's pooled RMS jerk on ``windows`` [m/s^3], pooled as a sweep pools each factor's
     (:meth:`Sweep.rms_jerk_per_factor`), so that an ``Edit_`` model's sweep can be judged against it."""
-    r = run(model, windows, None)
-    per_window = torch.sqrt(mean_square_jerk(r.acceleration.double(), windows.mask, windows.dt)).numpy()
-    return float(pooled_rms(per_window))
+    return float(pooled_rms(window_rms_jerk(run(model, windows, None), windows)))
 
 
 @dataclass(frozen=True)
@@ -225,7 +228,7 @@ def sweep(
         m = mask.double()
         gm.append(((r.gap.double() * m).sum(1) / m.sum(1)).numpy())
         sm.append(((r.speed.double() * m).sum(1) / m.sum(1)).numpy())
-        jerk.append(torch.sqrt(mean_square_jerk(r.acceleration.double(), mask, windows.dt)).numpy())
+        jerk.append(window_rms_jerk(r, windows))
     stack = lambda xs: np.stack(xs, axis=1)  # noqa: E731
     b = stack(behaved_psi)
     return Sweep(
