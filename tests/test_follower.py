@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from editfollower import fastpath
@@ -412,6 +412,9 @@ def test_the_safe_speed_keeps_the_standstill_gap_at_the_next_step_of_the_trapezo
     leader_braking=st.sampled_from([8.0, 5.0]),
     seed=st.integers(0, 2**31),
 )
+# both stopped at the smallest safe gap: the follower creeps, is stopped exactly on the reserve, and the next
+# state's "standing still" check then sat 3.5e-15 m on the wrong side of it (counted infeasible)
+@example(v=0.0, v_leader=0.0, extra=0.0, braking=8.0, leader_braking=8.0, seed=225)
 def test_the_filter_never_lets_an_aggressive_controller_collide(v, v_leader, extra, braking, leader_braking, seed):
     """Whatever the controller asks for (here: random, mostly full throttle) and however the leader moves within
     its stated braking limit, a follower that starts in a safe state keeps at least the standstill gap."""

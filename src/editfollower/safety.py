@@ -38,6 +38,7 @@ from editfollower.physics import ACCEL_LIMIT, spacing_update
 #: Constraint names of :attr:`SafetyFilter.counts`, in the order the filter applies them.
 CONSTRAINTS: tuple[str, ...] = ("non_finite", "acceleration", "jerk", "safe_speed", "infeasible")
 ROUNDING = 1e-6  # [m/s^2] a safe-speed bound this far below -max_braking still counts as feasible
+GAP_ROUNDING = 1e-9  # [m] a stop this far into the standstill reserve still counts as standing still safely
 #: The scalar types the batch-1 float path takes (anything else goes through numpy).
 FLOAT_TYPES: tuple[type, ...] = (float, int, np.float64, np.float32)
 
@@ -129,8 +130,9 @@ def _safe_speed(gap: Any, v_follower: Any, v_leader: Any, dt: float, config: Saf
     margin = gap - config.standstill_gap
     reserve = margin + v_leader * v_leader / (2.0 * b_lead) - 0.5 * dt * v_follower - b * dt * dt / 8.0
     half = 0.5 * b * dt
-    # standing still at the next step is safe if this step's distance alone fits (no final-stop rounding then)
-    still = ops.where(reserve + b * dt * dt / 8.0 >= 0, 0.0, -1.0)
+    # standing still at the next step is safe if this step's distance alone fits (no final-stop rounding then);
+    # a follower the filter stopped exactly on the reserve lands there only up to float rounding
+    still = ops.where(reserve + b * dt * dt / 8.0 >= -GAP_ROUNDING, 0.0, -1.0)
     stop = ops.where(reserve >= 0, ops.sqrt(half * half + 2.0 * b * ops.maximum(reserve, 0.0)) - half, still)
     # the next gap is affine in v' with slope -dt / 2, so the gap above s_min if v' were 0 (the trapezoid from the
     # margin), over dt / 2, is the fastest v' that keeps s_min
