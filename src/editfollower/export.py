@@ -48,17 +48,19 @@ torch.export-based exporter, the default since torch 2.9, needs ``onnxscript`` a
 Every step graph runs the model's own ``step``; the transformer's with :class:`SlotCache` (the fixed-capacity
 cache as graph state) in place of the growing :class:`~editfollower.models.transformer.KVCache`.
 
-Run an exported Edit_LSTM step by step (the inputs of other models: the ``inputs`` metadata)::
+Run an exported Edit_LSTM step by step (the inputs of other models: the ``inputs`` metadata; a relative model's
+step reads psi from its state, so psi goes only to the graphs whose ``step_inputs``/``begin_inputs`` list it)::
 
     python -c "import json, numpy as np, onnxruntime as ort
     begin, step = ort.InferenceSession('follower.begin.onnx'), ort.InferenceSession('follower.onnx')
     meta = step.get_modelmeta().custom_metadata_map
     state_names, psi = json.loads(meta['state']), np.array([float(meta['psi_median'])], np.float32)
     history = np.tile(np.array([[30.0, 20.0, 20.0, 0.0]], np.float32), (1, int(meta['history_steps']), 1))
-    state = dict(zip(state_names, begin.run(None, {'history': history, 'psi': psi})))
+    feeds = lambda names: {'psi': psi} if 'psi' in json.loads(meta[names]) else {}
+    state = dict(zip(state_names, begin.run(None, {'history': history, **feeds('begin_inputs')})))
     observation = history[:, -1]
     for _ in range(3):
-        acceleration, *next_state = step.run(None, {'observation': observation, 'psi': psi, **state})
+        acceleration, *next_state = step.run(None, {'observation': observation, **state, **feeds('step_inputs')})
         state = dict(zip(state_names, next_state))
         print(acceleration)  # (1,) [m/s^2]; apply it, observe the new gap and speeds
     "
