@@ -209,6 +209,15 @@ def test_controllability_and_report_commands_refuse_bad_input(tmp_path, capsys):
     assert "empty" in capsys.readouterr().err and not (tmp_path / "r.html").exists()
 
 
+@pytest.mark.parametrize("flag, value", [("--jerk-weight", "-1"), ("--knob-safety-weight", "nan"), ("--alpha", "inf")])
+def test_a_negative_or_non_finite_loss_weight_is_refused_before_anything_is_written(tmp_path, capsys, flag, value):
+    out = tmp_path / "run"
+    argv = ["train", "bundled", "--model", "lstm", "--courtesy", "headway", flag, value, "--out", str(out)]
+    assert main(argv) == 2
+    assert f"{flag} must be a finite number >= 0" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_simulate_writes_trajectories_for_each_psi(tmp_path, capsys):
     from editfollower.checkpoint import checkpoint_payload, save_checkpoint
     from editfollower.models import ModelConfig, build_model

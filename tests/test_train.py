@@ -27,6 +27,8 @@ from editfollower.losses import (
     batch_loss,
     direction_hinge,
     jerk_excess,
+    knob_safety,
+    late_braking,
     masked_mse,
     psi_requests,
     request_anchor,
@@ -577,10 +579,38 @@ def test_jerk_excess_is_the_extra_requests_jerk_beyond_the_allowed_ratio_of_thei
     assert float(jerk_excess(out, masked, 2, 1, 0.1)) == pytest.approx((100 + 91) / 2, rel=1e-5)
 
 
-@pytest.mark.parametrize("term", ["comfort_weight", "jerk_weight"])
-def test_the_comfort_terms_add_their_weight_times_their_jerk_figure_to_the_total(fhwa_windows, term):
+def test_knob_safety_known_numbers():
+    """Per sample: (2 m - gap)^2 below 2 m, (|a| - 4 m/s^2)^2 above 4 and (DRAC - 2 m/s^2)^2 above 2, where
+    DRAC = closing^2 / (2 max(gap, 2 m)); summed over a rollout's valid samples, averaged over rollouts."""
+    speed = torch.tensor([[20.0, 20.0, 20.0, 20.0]])
+    leader = torch.tensor([[20.0, 10.0, 12.0, 30.0]])  # closing 0, 10, 8, -10 m/s
+    gap = torch.tensor([[1.0, 20.0, 8.0, 50.0]])  # DRAC 0, 2.5, 4, 0
+    acceleration = torch.tensor([[0.0, -5.0, 0.0, 0.0]])
+    out = Rollout(speed=speed, gap=gap, acceleration=acceleration, command=acceleration)
+    assert torch.allclose(late_braking(out, leader), torch.tensor([[0.0, 0.25, 4.0, 0.0]]))
+    mask = torch.ones(1, 4, dtype=torch.bool)
+    # gap 1 m: 1; a = -5: 1; DRAC 2.5: 0.25; DRAC 4: 4; an opening gap: nothing
+    assert float(knob_safety(out, leader, mask)) == pytest.approx(1 + 1 + 0.25 + 4)
+    mask[0, 2] = False
+    assert float(knob_safety(out, leader, mask)) == pytest.approx(1 + 1 + 0.25)
+    # a second, safe rollout halves the mean; a rollout without a valid sample does not count
+    still = torch.zeros_like(acceleration)
+    two = Rollout(torch.cat([speed, speed]), torch.cat([gap, gap + 100]), torch.cat([acceleration, still]), still)
+    both = torch.cat([mask, torch.ones_like(mask)])
+    assert float(knob_safety(two, torch.cat([leader, leader]), both)) == pytest.approx((1 + 1 + 0.25) / 2)
+    both[1] = False
+    assert float(knob_safety(two, torch.cat([leader, leader]), both)) == pytest.approx(1 + 1 + 0.25)
+    calm = Rollout(speed=speed, gap=gap + 100, acceleration=still, command=still)
+    assert float(knob_safety(calm, leader, mask)) == 0.0  # a long gap leaves time to brake gently
+
+
+@pytest.mark.parametrize("term", ["comfort_weight", "jerk_weight", "knob_safety_weight"])
+def test_the_comfort_and_knob_safety_terms_add_their_weight_times_their_figure_to_the_total(fhwa_windows, term):
     """comfort_weight: E x the extras' jerk excess over their factor-1 rollout; jerk_weight: the mean square jerk
-    of every rollout, factor 1 and extras alike. Neither changes the rollouts or the other terms."""
+    of every rollout, factor 1 and extras alike; knob_safety_weight: E x the extras' safety per window. None
+    changes the rollouts or the other terms."""
+    if term == "knob_safety_weight":  # a leader that slows to half its speed: the extras run up to it
+        fhwa_windows = dataclasses.replace(fhwa_windows, leader_speed=fhwa_windows.leader_speed * 0.5)
     config = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8)
     torch.manual_seed(1)  # an initialisation whose extras are jerkier than 1.5x factor 1, whatever ran before
     model = build_model(config, Normalization.fit(fhwa_windows))
@@ -603,8 +633,12 @@ def test_the_comfort_terms_add_their_weight_times_their_jerk_figure_to_the_total
     with torch.no_grad():
         history, leader = fhwa_windows.history.repeat(1 + extra, 1, 1), fhwa_windows.leader_speed.repeat(1 + extra, 1)
         out = model(history, leader, fhwa_windows.dt, requests)
+    b = len(fhwa_windows)
     if term == "comfort_weight":
-        figure = extra * jerk_excess(out, mask, len(fhwa_windows), extra, fhwa_windows.dt)
+        figure = extra * jerk_excess(out, mask, b, extra, fhwa_windows.dt)
+    elif term == "knob_safety_weight":
+        extras = Rollout(*(x[b:] for x in (out.speed, out.gap, out.acceleration, out.command)))
+        figure = extra * knob_safety(extras, leader[b:], mask[b:])
     else:
         figure = mean_square_jerk(out.acceleration, mask, fhwa_windows.dt).mean()
     assert float(figure) > 0

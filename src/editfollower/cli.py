@@ -78,6 +78,12 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
         help=f"weight of the mean square jerk of an Edit_ model's rollouts [m^2/s^6], 0 = off [{d.jerk_weight:g}]",
     )
     g.add_argument(
+        "--knob-safety-weight",
+        type=float,
+        help="weight of the extra requests' safety per window, with late braking (DRAC over 2 m/s^2), 0 = off "
+        f"[{d.knob_safety_weight:g}]",
+    )
+    g.add_argument(
         "--selection",
         choices=SELECTIONS,
         help="kept epoch: validation loss x (1 + knob and comfort shortfall on a validation sweep), or loss alone "

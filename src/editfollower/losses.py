@@ -33,6 +33,9 @@ from editfollower.windows import WindowBatch
 
 SAFE_GAP = 2.0  # [m] gaps below this are penalised (a collision is gap <= 0)
 COMFORT_ACCELERATION = 4.0  # [m/s^2] |acceleration| above this is penalised
+#: [m/s^2] a deceleration rate to avoid a crash (closing speed^2 / 2 gap) above this costs in the extra requests'
+#: safety (:func:`knob_safety`): braking should start before the gap is short
+DRAC_MAX = 2.0
 SAFETY_WEIGHT = 1.0
 #: What the psi requests of a window are factors of (see the module docstring).
 ANCHORS: tuple[str, ...] = ("history", "recorded")
@@ -51,12 +54,36 @@ def behaved_psi(
     return discourtesy(rollout.speed, dt, metric, gap=rollout.gap, mask=mask, mode=mode, smooth=smooth)
 
 
-def safety_penalty(rollout: Rollout, mask: Tensor) -> Tensor:
-    """Squared shortfall below :data:`SAFE_GAP` [m] plus squared excess over :data:`COMFORT_ACCELERATION`."""
-    weight = mask.to(rollout.gap.dtype)
+def close_and_harsh(rollout: Rollout) -> Tensor:
+    """(B, F) per sample: squared shortfall of the gap below :data:`SAFE_GAP` [m] plus squared excess of
+    |acceleration| over :data:`COMFORT_ACCELERATION` [m/s^2]."""
     close = torch.relu(SAFE_GAP - rollout.gap) ** 2
     harsh = torch.relu(rollout.acceleration.abs() - COMFORT_ACCELERATION) ** 2
-    return ((close + harsh) * weight).sum() / weight.sum().clamp_min(1.0)
+    return close + harsh
+
+
+def late_braking(rollout: Rollout, leader_speed: Tensor) -> Tensor:
+    """(B, F) per sample: squared excess over :data:`DRAC_MAX` of the deceleration rate to avoid a crash,
+    ``closing^2 / (2 max(gap, SAFE_GAP))`` [m/s^2] (the braking that stops the closing before contact if the
+    leader holds its speed; below SAFE_GAP the gap term takes over). leader_speed: (B, F) [m/s]."""
+    closing = torch.relu(rollout.speed - leader_speed)
+    return torch.relu(closing**2 / (2 * rollout.gap.clamp_min(SAFE_GAP)) - DRAC_MAX) ** 2
+
+
+def safety_penalty(rollout: Rollout, mask: Tensor) -> Tensor:
+    """Mean of :func:`close_and_harsh` over the valid samples of ``mask`` (B, F)."""
+    weight = mask.to(rollout.gap.dtype)
+    return (close_and_harsh(rollout) * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+def knob_safety(rollout: Rollout, leader_speed: Tensor, mask: Tensor) -> Tensor:
+    """Safety of the knob's other settings: per rollout the sum over its valid samples of
+    :func:`close_and_harsh` and :func:`late_braking`, averaged over the rollouts. Summed over time, not averaged:
+    a setting that runs into its leader fails its window, and a mean over every sample of a batch dilutes that
+    failure until it moves nothing. rollout, leader_speed [m/s], mask: (B, F) -> scalar."""
+    weight = mask.to(rollout.gap.dtype)
+    cost = (close_and_harsh(rollout) + late_braking(rollout, leader_speed)) * weight
+    return cost.sum() / mask.any(dim=1).sum().clamp_min(1)
 
 
 def direction_hinge(moved: Tensor, turned: Tensor, margin: float = 0.5) -> Tensor:
@@ -142,6 +169,7 @@ def batch_loss(
     anchor: str = "history",
     comfort_weight: float = 0.0,
     jerk_weight: float = 0.0,
+    knob_safety_weight: float = 0.0,
 ) -> LossTerms:
     """Loss of one batch, with training at various psi for a conditioned model (see the module docstring).
 
@@ -171,6 +199,8 @@ def batch_loss(
         jerk_weight: weight of the mean square jerk [m^2/s^6] of every rollout of the batch, the factor-1 one
             and the extras alike (0: off; part of ``total``). It keeps the knob's settings and "this driver"
             smooth in absolute terms, where :func:`jerk_excess` only compares the settings with factor 1.
+        knob_safety_weight: weight of :func:`knob_safety` of the extra requests' rollouts (0: off; part of
+            ``total``): their safety per window, with late braking, on top of the mean safety penalty.
     """
     core = model.module if hasattr(model, "module") else model
     config = core.config
@@ -215,4 +245,7 @@ def batch_loss(
         total = total + comfort_weight * extra_requests * jerk_excess(out, all_mask, b, extra_requests, dt)
     if jerk_weight:
         total = total + jerk_weight * mean_square_jerk(out.acceleration, all_mask, dt).mean()
+    if extra_requests and knob_safety_weight:
+        extras = Rollout(*(x[b:] for x in (out.speed, out.gap, out.acceleration, out.command)))
+        total = total + knob_safety_weight * extra_requests * knob_safety(extras, leader[b:], all_mask[b:])
     return LossTerms(total, speed, spacing, courtesy, courtesy_extra, safety, knob)

@@ -111,7 +111,8 @@ class TrainConfig:
         rollout; 0 = off). jerk_weight: weight of the mean square jerk of every rollout of an ``Edit_`` model's
         batch (:func:`~editfollower.physics.mean_square_jerk`, [m^2/s^6]; 0 = off). knob_only: with
         ``warm_start`` only: only the psi weights learn (:func:`~editfollower.warm_start.train_knob_only`), so a
-        relative model drives exactly as its baseline at factor 1.
+        relative model drives exactly as its baseline at factor 1. knob_safety_weight: weight of the extra
+        requests' safety per window (:func:`~editfollower.losses.knob_safety`, with late braking; 0 = off).
     """
 
     epochs: int = 30
@@ -141,6 +142,7 @@ class TrainConfig:
     comfort_weight: float = 0.0
     jerk_weight: float = 0.0
     knob_only: bool = False
+    knob_safety_weight: float = 0.0
 
     #: Settings that only an ``Edit_`` model's training reads (a baseline's loss has no psi, and it always keeps
     #: the epoch of lowest validation loss).
@@ -156,6 +158,7 @@ class TrainConfig:
         "comfort_weight",
         "jerk_weight",
         "knob_only",
+        "knob_safety_weight",
     )
 
     def to_dict(self) -> dict[str, Any]:
@@ -174,6 +177,7 @@ class TrainConfig:
         data.setdefault("comfort_weight", 0.0)  # a dict from before the comfort terms trained without them
         data.setdefault("jerk_weight", 0.0)
         data.setdefault("knob_only", False)
+        data.setdefault("knob_safety_weight", 0.0)
         if "request_range" in data:
             data["request_range"] = tuple(data["request_range"])
         return cls(**data)
@@ -274,6 +278,7 @@ def training_loss(
         anchor=config.anchor,
         comfort_weight=config.comfort_weight,
         jerk_weight=config.jerk_weight,
+        knob_safety_weight=config.knob_safety_weight,
     )
 
 
