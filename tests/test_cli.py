@@ -214,7 +214,7 @@ def test_a_negative_or_non_finite_loss_weight_is_refused_before_anything_is_writ
     out = tmp_path / "run"
     argv = ["train", "bundled", "--model", "lstm", "--courtesy", "headway", flag, value, "--out", str(out)]
     assert main(argv) == 2
-    assert f"{flag} must be a finite number >= 0" in capsys.readouterr().err
+    assert f"({flag}) must be a finite number >= 0" in capsys.readouterr().err
     assert not out.exists()
 
 

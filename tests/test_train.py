@@ -550,6 +550,14 @@ def test_train_config_round_trips_through_its_dict():
         TrainConfig.from_dict({**config.to_dict(), "learning_rate": 1.0})
 
 
+@pytest.mark.parametrize("name", TrainConfig.LOSS_WEIGHTS)
+@pytest.mark.parametrize("value", [-1.0, float("nan"), float("inf")])
+def test_a_loss_weight_must_be_finite_and_not_negative(name, value):
+    with pytest.raises(EditFollowerError, match=f"{name} .* must be a finite number >= 0"):
+        TrainConfig(**{name: value})
+    assert getattr(TrainConfig(**{name: 0.0}), name) == 0.0
+
+
 def test_direction_hinge_is_zero_once_behaviour_moves_the_asked_way_far_enough():
     turned = torch.tensor([1.0, 1.0, 1.0, -2.0, -2.0, 0.0])
     moved = torch.tensor([0.5, 2.0, -1.0, -1.0, 0.5, 0.3])
@@ -637,8 +645,7 @@ def test_the_comfort_and_knob_safety_terms_add_their_weight_times_their_figure_t
     if term == "comfort_weight":
         figure = extra * jerk_excess(out, mask, b, extra, fhwa_windows.dt)
     elif term == "knob_safety_weight":
-        extras = Rollout(*(x[b:] for x in (out.speed, out.gap, out.acceleration, out.command)))
-        figure = extra * knob_safety(extras, leader[b:], mask[b:])
+        figure = extra * knob_safety(out.rows(slice(b, None)), leader[b:], mask[b:])
     else:
         figure = mean_square_jerk(out.acceleration, mask, fhwa_windows.dt).mean()
     assert float(figure) > 0

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -335,10 +334,6 @@ def _request_range(text: str) -> tuple[float, float]:
     return lo, hi
 
 
-#: Training flags that weight a loss term: a negative one would train the model to seek what the term penalises.
-LOSS_WEIGHTS = ("alpha", "knob_weight", "rank_weight", "comfort_weight", "jerk_weight", "knob_safety_weight")
-
-
 def train_config_from_args(args: argparse.Namespace, **fixed: Any):
     """A TrainConfig from the training flags that were given (the rest keep TrainConfig's defaults)."""
     from editfollower.train import TrainConfig
@@ -364,11 +359,6 @@ def train_config_from_args(args: argparse.Namespace, **fixed: Any):
         for k in (*names, "device", "max_windows", "selection", "anchor", "warm_start")
         if getattr(args, k, None) is not None
     }
-    for name in LOSS_WEIGHTS:
-        weight = values.get(name)
-        if weight is not None and not (math.isfinite(weight) and weight >= 0):
-            flag = "--" + name.replace("_", "-")
-            raise EditFollowerError(f"{flag} must be a finite number >= 0 (a loss weight), got {weight:g}")
     if getattr(args, "request_range", None):
         values["request_range"] = _request_range(args.request_range)
     values.update(fixed)

@@ -220,7 +220,7 @@ def batch_loss(
     out = model(history, leader, dt, requests)
     behaved = core.standardize_psi(behaved_psi(out, config.metric, dt, all_mask, mode, smooth))
     wanted = core.standardize_psi(requests)
-    first = Rollout(*(x[:b] for x in (out.speed, out.gap, out.acceleration, out.command)))
+    first = out.rows(slice(None, b))
     speed = masked_mse(first.speed, batch.speed, mask)
     spacing = masked_mse(first.gap, batch.gap, mask)
     leak_free = anchor == "history"
@@ -246,6 +246,6 @@ def batch_loss(
     if jerk_weight:
         total = total + jerk_weight * mean_square_jerk(out.acceleration, all_mask, dt).mean()
     if extra_requests and knob_safety_weight:
-        extras = Rollout(*(x[b:] for x in (out.speed, out.gap, out.acceleration, out.command)))
+        extras = out.rows(slice(b, None))
         total = total + knob_safety_weight * extra_requests * knob_safety(extras, leader[b:], all_mask[b:])
     return LossTerms(total, speed, spacing, courtesy, courtesy_extra, safety, knob)

@@ -162,6 +162,10 @@ class Rollout:
     acceleration: Tensor
     command: Tensor
 
+    def rows(self, index: slice) -> Rollout:
+        """The rollouts of rows ``index`` (a slice of B)."""
+        return Rollout(self.speed[index], self.gap[index], self.acceleration[index], self.command[index])
+
 
 def mean_square_jerk(acceleration: Tensor, mask: Tensor, dt: float) -> Tensor:
     """(B,) mean square jerk [m^2/s^6] of each row of ``acceleration`` (B, F) [m/s^2], ``diff / dt`` over the

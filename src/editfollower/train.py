@@ -160,6 +160,22 @@ class TrainConfig:
         "knob_only",
         "knob_safety_weight",
     )
+    #: Settings that weight a loss term: a negative one would train the model to seek what the term penalises.
+    LOSS_WEIGHTS: ClassVar[tuple[str, ...]] = (
+        "alpha",
+        "knob_weight",
+        "rank_weight",
+        "comfort_weight",
+        "jerk_weight",
+        "knob_safety_weight",
+    )
+
+    def __post_init__(self) -> None:
+        for name in self.LOSS_WEIGHTS:
+            weight = getattr(self, name)
+            if not (math.isfinite(weight) and weight >= 0):
+                flag = "--" + name.replace("_", "-")
+                raise EditFollowerError(f"{name} ({flag}) must be a finite number >= 0 (a loss weight), got {weight:g}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form."""
