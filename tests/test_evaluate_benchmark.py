@@ -466,3 +466,38 @@ def test_architecture_options_reach_only_the_models_they_are_for(tmp_path):
     assert all(c.hidden == 8 for c in configs.values())
     assert [n for n, c in configs.items() if c.cah] == ["idm", "lstm_idm"]
     assert [n for n, c in configs.items() if not c.idm_per_step] == ["lstm_idm"]
+
+
+def test_recipes_train_the_headway_edit_lstm_warm_and_knob_only(events, tmp_path):
+    """By default the leak-free headway Edit_LSTM trains with its recipe: from its baseline, only the psi weights
+    learning, relative to the observed style, so at factor 1 it drives exactly as the baseline; ``recipes={}``
+    and the paper's recorded anchor train it with the shared settings."""
+    out = tmp_path / "bench"
+    options = dict(seeds=1, models=["lstm"], metrics=["headway"], model_options={"hidden": 8}, progress=False)
+    lines: list[str] = []
+    result = run_benchmark(events, out, train_config=TINY, log=lines.append, **options)
+    spec = strict_json((out / "runs/seed0/edit_lstm_headway/run.json").read_text())
+    assert spec["model_config"]["request"] == "relative"
+    assert spec["train_config"]["warm_start"] == str(out / "runs/seed0/lstm/model.pt")
+    train_config = spec["train_config"]
+    assert train_config["knob_only"] and train_config["knob_safety_weight"] == 20.0
+    assert train_config["request_range"] == [0.5, 1.75] and train_config["jerk_weight"] == 10.0
+    edit = strict_json((out / "runs/seed0/edit_lstm_headway/evaluation.json").read_text())
+    base = strict_json((out / "runs/seed0/lstm/evaluation.json").read_text())
+    assert edit["psi_anchor"]["spacing_mse"] == pytest.approx(base["recorded"]["spacing_mse"], rel=1e-6)
+    about = "\n".join(result.results().about)
+    assert "Recipe of Edit_LSTM (headway): warm start, request=relative, knob_only=True" in about
+    assert "knob_safety_weight=20, request_range=0.5,1.75" in about
+
+    lines.clear()
+    again = run_benchmark(events, out, train_config=TINY, log=lines.append, **options)
+    assert again.skipped == 2 and not any("trained with" in line for line in lines)
+    plain = run_benchmark(events, out, train_config=TINY, log=lines.append, recipes={}, **options)
+    assert plain.skipped == 2 and any("trained with" in line and "knob_only=True" in line for line in lines)
+    assert not any(line.startswith("Recipe of") for line in plain.results().about)
+
+    paper = dataclasses.replace(TINY, anchor="recorded")
+    run_benchmark(events, tmp_path / "paper", train_config=paper, log=lines.append, **options)
+    spec = strict_json((tmp_path / "paper/runs/seed0/edit_lstm_headway/run.json").read_text())
+    assert spec["train_config"]["warm_start"] is None and not spec["train_config"]["knob_only"]
+    assert spec["model_config"]["request"] == "absolute"

@@ -320,6 +320,14 @@ def _add_model_verbs(sub: Any) -> None:
         help="each Edit_ run starts from its same-seed baseline (off)",
     )
     p.add_argument(
+        "--no-recipes",
+        dest="recipes",
+        action="store_false",
+        help="train every Edit_ run with the shared settings; by default the leak-free headway Edit_LSTM and"
+        " Edit_Transformer train with their measured recipes (warm, knob-only, knob safety; benchmark.md lists"
+        " them)",
+    )
+    p.add_argument(
         "--shard",
         metavar="I/N",
         help="train only share I (0-based) of N shares of the runs, balanced by expected training time, so N"

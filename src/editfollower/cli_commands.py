@@ -467,6 +467,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         shard=shard,
         warm_start=args.warm_start_runs,
+        recipes=None if args.recipes else {},
     )
     return 0
 

@@ -35,6 +35,9 @@ Choices:
   (:func:`~editfollower.warm_start.warm_start`), which the plan trains first; the path goes into the run's
   TrainConfig. Under shards, an ``Edit_`` run whose baseline another shard trains waits for it (the plan's order
   makes every wait one on an earlier run, so shards never wait on each other in a circle).
+- Recipes (:data:`~editfollower.experiments.recipes.RECIPES`): the leak-free ``Edit_`` runs of a model whose
+  aims the shared settings miss train with that model's measured recipe on top of them (a warm start included);
+  ``recipes={}`` trains every run with the shared settings.
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ from editfollower.discourtesy import METRICS
 from editfollower.errors import DataError, EditFollowerError
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
 from editfollower.experiments.jsonfiles import read_json, write_json
+from editfollower.experiments.recipes import RECIPES, Recipe, recipe_for
 from editfollower.experiments.records import Results, write_results
 from editfollower.models import ARCHITECTURE_OPTIONS, MODELS, ModelConfig
 from editfollower.tables import ARCHITECTURES
@@ -116,7 +120,8 @@ class Setup:
         runs: runs in the plan (every shard's). seeds: K. events: events given. fingerprint: their
         :func:`~editfollower.checkpoint.dataset_fingerprint`. models, metrics: as asked. budget_minutes: wall
         time [min] (None: no limit). shared_config: the TrainConfig settings every run shares. model_options:
-        extra ModelConfig fields. warm_start: Edit_ runs start from their same-seed baseline.
+        extra ModelConfig fields. warm_start: Edit_ runs start from their same-seed baseline. recipes: the
+        ``Edit_`` models that train with their own recipe, each ``"Edit_LSTM (headway): warm start, ..."``.
     """
 
     runs: int
@@ -129,6 +134,7 @@ class Setup:
     shared_config: dict[str, Any]
     model_options: dict[str, Any]
     warm_start: bool = False
+    recipes: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -160,6 +166,7 @@ class BenchmarkResult:
             f"Shared training config: {json.dumps(s.shared_config)}",
             f"Model options: {json.dumps(s.model_options) if s.model_options else 'defaults'}",
             f"Edit_ runs start from: {'their same-seed baseline (warm start)' if s.warm_start else 'a fresh init'}",
+            *(f"Recipe of {line}" for line in s.recipes),
         )
         title = f"Benchmark: {s.runs} runs, {s.seeds} grouped split seeds, {s.events} events"
         return Results(tuple(self.records), title, about)
@@ -327,7 +334,8 @@ def _finished(run_dir: Path) -> bool:
 
 
 def _check_finished(run_dir: Path, spec: RunSpec, fingerprint: str, base_config: TrainConfig, warm_start: bool) -> str:
-    """The log line of a run finished before; refuses one evaluated on other data."""
+    """The log line of a run finished before (``base_config`` and ``warm_start``: what this invocation would train
+    it with); refuses one evaluated on other data."""
     evaluation = _read_json(run_dir / "evaluation.json")
     if evaluation.get("data", {}).get("events_fingerprint") != fingerprint:
         raise EditFollowerError(
@@ -340,6 +348,17 @@ def _check_finished(run_dir: Path, spec: RunSpec, fingerprint: str, base_config:
     return "done before, skipped" + (f" (trained with {differs})" if differs else "")
 
 
+def _with_recipe(
+    spec: RunSpec, base_config: TrainConfig, warm_start: bool, recipes: dict[tuple[str, str], Recipe]
+) -> tuple[TrainConfig, bool, dict[str, Any]]:
+    """The shared training config, the warm start and the extra ModelConfig fields of ``spec``: this invocation's,
+    with the run's recipe (:func:`~editfollower.experiments.recipes.recipe_for`) on top where it has one."""
+    recipe = recipe_for(spec.name, spec.metric, base_config.anchor, recipes)
+    if recipe is None:
+        return base_config, warm_start, {}
+    return dataclasses.replace(base_config, **recipe.train), warm_start or recipe.warm_start, dict(recipe.model)
+
+
 def _run_settings(
     spec: RunSpec,
     run_dir: Path,
@@ -350,7 +369,8 @@ def _run_settings(
 ) -> tuple[ModelConfig, TrainConfig]:
     """The model and training config of a run: those saved in its ``run.json`` by an earlier invocation (so that
     it resumes as it started), else new ones with the time budget ``share(spec)`` [min] (and, with
-    ``warm_start``, an Edit_ run's same-seed baseline ``model.pt``), saved there."""
+    ``warm_start``, an Edit_ run's same-seed baseline ``model.pt``), saved there. ``base_config``, ``options``
+    and ``warm_start`` are the run's own (:func:`_with_recipe`)."""
     spec_path = run_dir / "run.json"
     if spec_path.is_file():
         saved = _read_json(spec_path)
@@ -468,6 +488,7 @@ def run_benchmark(
     shard: tuple[int, int] | None = None,
     first_seed: int = 0,
     warm_start: bool = False,
+    recipes: dict[tuple[str, str], Recipe] | None = None,
 ) -> BenchmarkResult:
     """Train and evaluate every run of :func:`plan_runs` into ``out`` and write the tables.
 
@@ -491,6 +512,8 @@ def run_benchmark(
         first_seed: the first split seed.
         warm_start: each Edit_ run starts from its same-seed baseline (see the module docstring); a run started
             by an earlier invocation keeps the start its ``run.json`` says.
+        recipes: (architecture, metric) -> the recipe its leak-free Edit_ runs train with on top of
+            ``train_config`` (None: :data:`~editfollower.experiments.recipes.RECIPES`; ``{}``: none).
 
     Returns:
         The records of every run of the plan done so far (by any shard), the files written, and the counts.
@@ -499,6 +522,7 @@ def run_benchmark(
     out = Path(out)
     base_config = train_config or TrainConfig()
     options = dict(model_options or {})
+    recipes = RECIPES if recipes is None else dict(recipes)
     runs = plan_runs(models, metrics, seeds, first_seed)
     mine = runs if shard is None else shard_runs(runs, shard[1])[shard[0]]
     fingerprint = dataset_fingerprint(events)
@@ -514,6 +538,12 @@ def run_benchmark(
         shared,
         options,
         warm_start,
+        tuple(
+            f"{RunSpec(name, metric, 0).label}: {recipe.describe()}"
+            for name in models
+            for metric in metrics
+            if (recipe := recipe_for(name, metric, base_config.anchor, recipes)) is not None
+        ),
     )
     trained = skipped = evaluated = 0
     pending = [spec for spec in mine if not _finished(out / "runs" / spec.run_id)]
@@ -534,11 +564,14 @@ def run_benchmark(
             continue
         run_dir = out / "runs" / spec.run_id
         prefix = f"[{i:{len(str(len(runs)))}d}/{len(runs)}] seed {spec.seed} {spec.label}"
+        own_config, own_warm_start, own_options = _with_recipe(spec, base_config, warm_start, recipes)
         if _finished(run_dir):
-            log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, base_config, warm_start)}")
+            log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, own_config, own_warm_start)}")
             skipped += 1
             continue
-        model_config, config = _run_settings(spec, run_dir, base_config, options, share, warm_start)
+        model_config, config = _run_settings(
+            spec, run_dir, own_config, {**options, **own_options}, share, own_warm_start
+        )
         if spec in pending:
             pending.remove(spec)
         say = lambda line, p=prefix: log(f"{p}: {line}")  # noqa: E731

@@ -1,0 +1,68 @@
+"""The benchmark's per-model recipes: the settings an ``Edit_`` run of one (architecture, psi metric) trains with
+on top of the benchmark's shared ones, where the shared settings were measured to miss that model's aims.
+
+Each recipe is what docs/results.md measured over the split seeds: with the shared (cold, free) settings the
+headway ``Edit_LSTM`` and ``Edit_Transformer`` pay for their knob at factor 1 (1.61x and 1.40x their baselines'
+spacing MSE) and the Transformer with jerk; warm-started with only their psi weights learning, relative to the
+observed style, they drive as their baselines at factor 1. Their knob-safety weights differ because the one
+that keeps the LSTM's extra requests from colliding (20) stops the Transformer's knob, and the Transformer's
+(0.1667) does not keep the LSTM safe ("Collisions at 1.5x with knob-only training"). The paper's recipe
+(``anchor="recorded"``) takes no recipe: its tables are the paper's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Overrides for the ``Edit_`` runs of one (architecture, psi metric).
+
+    Attributes:
+        train: :class:`~editfollower.train.TrainConfig` fields. model: :class:`~editfollower.models.ModelConfig`
+        fields. warm_start: start from the same-seed baseline's kept checkpoint (the benchmark trains it first).
+    """
+
+    train: Mapping[str, Any]
+    model: Mapping[str, Any] = field(default_factory=dict)
+    warm_start: bool = False
+
+    def describe(self) -> str:
+        """``warm start, request=relative, knob_only=True, ...``: one line for the benchmark's header."""
+        parts = ["warm start"] if self.warm_start else []
+        parts += [f"{k}={_text(v)}" for k, v in {**self.model, **self.train}.items()]
+        return ", ".join(parts)
+
+
+def _text(value: Any) -> str:
+    """A setting as the command line writes it: ``0.5,1.75``, ``20``, ``True``, ``relative``."""
+    if isinstance(value, tuple):
+        return ",".join(_text(v) for v in value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+#: Knob-only training from the baseline, with the comfort and jerk terms of the main job's Edit_ models.
+KNOB_ONLY: dict[str, Any] = {"knob_only": True, "comfort_weight": 1.0, "jerk_weight": 10.0}
+
+#: (architecture, psi metric) -> its recipe. Every other Edit_ run trains with the shared settings.
+RECIPES: dict[tuple[str, str], Recipe] = {
+    # 20 per window on the extra requests, drawn up to 1.75x: 0 collisions on 5 seeds (1 of 9 events without)
+    ("lstm", "headway"): Recipe(
+        {**KNOB_ONLY, "knob_safety_weight": 20.0, "request_range": (0.5, 1.75)}, {"request": "relative"}, True
+    ),
+    # 0.1667 (about 1/6, the late-braking penalty at weight 1 shared over a window's six rollouts)
+    ("transformer", "headway"): Recipe({**KNOB_ONLY, "knob_safety_weight": 0.1667}, {"request": "relative"}, True),
+}
+
+
+def recipe_for(
+    name: str, metric: str | None, anchor: str, recipes: Mapping[tuple[str, str], Recipe] = RECIPES
+) -> Recipe | None:
+    """The recipe of an ``Edit_`` run of architecture ``name`` for ``metric`` trained with ``anchor``; None for a
+    baseline, a model without one, or the paper's recorded anchor."""
+    if metric is None or anchor != "history":
+        return None
+    return recipes.get((name, metric))
