@@ -36,6 +36,7 @@ from editfollower.data.split import assign_splits
 from editfollower.data.store import read_events, write_events
 from editfollower.errors import EditFollowerError
 from editfollower.experiments.benchmark import BenchmarkResult, combine_shards, plan_runs, run_benchmark
+from editfollower.experiments.recipes import COMFORT_TERMS
 from editfollower.files import atomic_write
 from editfollower.summary import format_summary, plot_summary, summarize
 from editfollower.train import TrainConfig
@@ -58,7 +59,7 @@ MAIN_JOB_MODEL_OPTIONS: dict[str, Any] = {"idm_per_step": False, "cah": True}
 #: Training settings of the main job besides TrainConfig's defaults: the Edit_ models' comfort terms on. The jerk
 #: term (weight 10 on the mean square jerk [m^2/s^6] of every rollout) brought Edit_LSTM_IDM's largest sweep jerk
 #: within 1.5x its baseline's; without it the wider knobs of some seeds drove twice as jerky (docs/results.md).
-MAIN_JOB_TRAIN_OPTIONS: dict[str, Any] = {"comfort_weight": 1.0, "jerk_weight": 10.0}
+MAIN_JOB_TRAIN_OPTIONS: dict[str, Any] = dict(COMFORT_TERMS)
 #: Grouped split seeds: the test split of one seed holds about 11 events, so one seed's figures are noisy and the
 #: report's verdict gives each figure's spread over the seeds.
 MAIN_JOB_SEEDS = 3

@@ -44,8 +44,12 @@ def _text(value: Any) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
-#: Knob-only training from the baseline, with the comfort and jerk terms of the main job's Edit_ models.
-KNOB_ONLY: dict[str, Any] = {"knob_only": True, "comfort_weight": 1.0, "jerk_weight": 10.0}
+#: The comfort terms of the Edit_ models that carry them (the main job's, the recipes'): the knob settings' comfort
+#: term at weight 1 and the mean square jerk [m^2/s^6] of every rollout at weight 10.
+COMFORT_TERMS: dict[str, Any] = {"comfort_weight": 1.0, "jerk_weight": 10.0}
+
+#: Knob-only training from the baseline, with the comfort terms.
+KNOB_ONLY: dict[str, Any] = {"knob_only": True, **COMFORT_TERMS}
 
 #: (architecture, psi metric) -> its recipe. Every other Edit_ run trains with the shared settings.
 RECIPES: dict[tuple[str, str], Recipe] = {
