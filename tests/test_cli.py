@@ -183,6 +183,8 @@ def test_the_whole_pipeline_ends_with_a_report(tmp_path, capsys):
         "lstm_idm",
     ]
     assert not json.loads((runs / "lstm_idm" / "run.json").read_text())["model_config"]["idm_per_step"]
+    edit = json.loads((runs / "edit_lstm_idm_headway" / "run.json").read_text())["train_config"]
+    assert edit["warm_start"] is None and not edit["knob_only"]  # the benchmark's recipe is not the main job's
     assert (out / "benchmark" / "table_accuracy.md").is_file()
     summary = (out / "controllability" / "summary.csv").read_text().splitlines()
     assert len(summary) == 1 + 2  # a header and the two Edit_ models of the headway knob

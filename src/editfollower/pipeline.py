@@ -99,6 +99,7 @@ def _train_shard(
         first_seed=seed,
         train_config=train_config,
         model_options={**MAIN_JOB_MODEL_OPTIONS, **(model_options or {})},
+        recipes={},  # the benchmark's recipes were measured on its per-step models, not on the main job's
     )
 
 

@@ -2,12 +2,13 @@
 on top of the benchmark's shared ones, where the shared settings were measured to miss that model's aims.
 
 Each recipe is what docs/results.md measured over the split seeds: with the shared (cold, free) settings the
-headway ``Edit_LSTM`` and ``Edit_Transformer`` pay for their knob at factor 1 (1.61x and 1.40x their baselines'
-spacing MSE) and the Transformer with jerk; warm-started with only their psi weights learning, relative to the
-observed style, they drive as their baselines at factor 1. Their knob-safety weights differ because the one
-that keeps the LSTM's extra requests from colliding (20) stops the Transformer's knob, and the Transformer's
-(0.1667) does not keep the LSTM safe ("Collisions at 1.5x with knob-only training"). The paper's recipe
-(``anchor="recorded"``) takes no recipe: its tables are the paper's.
+headway ``Edit_LSTM``, ``Edit_Transformer`` and per-step ``Edit_LSTM_IDM`` pay for their knob at factor 1 (and
+the Transformer with jerk); warm-started with only their psi weights learning, relative to the observed style,
+they drive as their baselines at factor 1. Their knob-safety weights differ because the one that keeps the
+LSTM's extra requests from colliding (20) stops the Transformer's knob, and the Transformer's (0.1667) does not
+keep the LSTM safe ("Collisions at 1.5x with knob-only training"). The paper's recipe (``anchor="recorded"``)
+takes no recipe: its tables are the paper's. Nor does the main job (``pipeline``), whose own settings (the
+per-event ACC-model LSTM_IDM) meet the aims without one.
 """
 
 from __future__ import annotations
@@ -59,6 +60,10 @@ RECIPES: dict[tuple[str, str], Recipe] = {
     ),
     # 0.1667 (about 1/6, the late-braking penalty at weight 1 shared over a window's six rollouts)
     ("transformer", "headway"): Recipe({**KNOB_ONLY, "knob_safety_weight": 0.1667}, {"request": "relative"}, True),
+    # per step (the benchmark's lstm_idm): cold, it cost 1.18x at factor 1 and kept epoch 2 on two of three seeds
+    ("lstm_idm", "headway"): Recipe(KNOB_ONLY, {"request": "relative"}, True),
+    # cold, the jerk knob cost 1.5x at factor 1; knob-only at jerk weight 10 it drove 1.8x as jerky as its baseline
+    ("lstm_idm", "jerk"): Recipe({**KNOB_ONLY, "jerk_weight": 100.0}, {"request": "relative"}, True),
 }
 
 
