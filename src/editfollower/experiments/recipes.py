@@ -52,18 +52,23 @@ COMFORT_TERMS: dict[str, Any] = {"comfort_weight": 1.0, "jerk_weight": 10.0}
 #: Knob-only training from the baseline, with the comfort terms.
 KNOB_ONLY: dict[str, Any] = {"knob_only": True, **COMFORT_TERMS}
 
+
+def knob_only(**train: Any) -> Recipe:
+    """The one shape every recipe has today: warm from the baseline, only the psi weights learning, the request
+    relative to the observed style, :data:`KNOB_ONLY` with ``train`` (TrainConfig fields) over it."""
+    return Recipe({**KNOB_ONLY, **train}, {"request": "relative"}, warm_start=True)
+
+
 #: (architecture, psi metric) -> its recipe. Every other Edit_ run trains with the shared settings.
 RECIPES: dict[tuple[str, str], Recipe] = {
     # 20 per window on the extra requests, drawn up to 1.75x: 0 collisions on 5 seeds (1 of 9 events without)
-    ("lstm", "headway"): Recipe(
-        {**KNOB_ONLY, "knob_safety_weight": 20.0, "request_range": (0.5, 1.75)}, {"request": "relative"}, True
-    ),
+    ("lstm", "headway"): knob_only(knob_safety_weight=20.0, request_range=(0.5, 1.75)),
     # 0.1667 (about 1/6, the late-braking penalty at weight 1 shared over a window's six rollouts)
-    ("transformer", "headway"): Recipe({**KNOB_ONLY, "knob_safety_weight": 0.1667}, {"request": "relative"}, True),
+    ("transformer", "headway"): knob_only(knob_safety_weight=0.1667),
     # per step (the benchmark's lstm_idm): cold, it cost 1.18x at factor 1 and kept epoch 2 on two of three seeds
-    ("lstm_idm", "headway"): Recipe(KNOB_ONLY, {"request": "relative"}, True),
+    ("lstm_idm", "headway"): knob_only(),
     # cold, the jerk knob cost 1.5x at factor 1; knob-only at jerk weight 10 it drove 1.8x as jerky as its baseline
-    ("lstm_idm", "jerk"): Recipe({**KNOB_ONLY, "jerk_weight": 100.0}, {"request": "relative"}, True),
+    ("lstm_idm", "jerk"): knob_only(jerk_weight=100.0),
 }
 
 
