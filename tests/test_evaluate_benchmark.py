@@ -37,6 +37,7 @@ from editfollower.experiments.evaluate import (
     format_evaluation,
 )
 from editfollower.experiments.jsonfiles import write_json
+from editfollower.experiments.recipes import RECIPES, Recipe, recipe_for
 from editfollower.experiments.records import read_results
 from editfollower.metrics import run, spacing_mse
 from editfollower.models import ModelConfig
@@ -466,6 +467,37 @@ def test_architecture_options_reach_only_the_models_they_are_for(tmp_path):
     assert all(c.hidden == 8 for c in configs.values())
     assert [n for n, c in configs.items() if c.cah] == ["idm", "lstm_idm"]
     assert [n for n, c in configs.items() if not c.idm_per_step] == ["lstm_idm"]
+
+
+def test_a_baseline_takes_its_jerk_term_from_its_recipe_never_from_the_edit_runs_shared_settings(tmp_path):
+    """The shared comfort terms are the Edit_ runs'; a baseline's recipe (key (architecture, None)) may give it a
+    jerk term of its own, which the paper's recorded anchor and another architecture than its own drop."""
+    shared = dataclasses.replace(TINY, comfort_weight=1.0, jerk_weight=10.0)
+    specs = {s.run_id.split("/")[1]: s for s in benchmark.plan_runs(["idm", "lstm_idm"], ["speed"], 1)}
+    smooth = {("lstm_idm", None): Recipe({"jerk_weight": 30.0}, measured_on={"idm_per_step": True, "cah": False})}
+
+    def jerk(run: str, config: TrainConfig = shared, recipes=smooth, options=None) -> float:
+        return benchmark._with_recipe(specs[run], config, False, recipes, options or {})[0].jerk_weight
+
+    assert jerk("lstm_idm") == 30.0 and jerk("idm") == 0.0
+    assert jerk("edit_lstm_idm_speed") == jerk("edit_idm_speed") == 10.0
+    assert jerk("lstm_idm", recipes=RECIPES) == jerk("lstm_idm", recipes={}) == 0.0  # the default has none
+    assert jerk("lstm_idm", dataclasses.replace(shared, anchor="recorded")) == 0.0
+    # measured per step on plain IDM: a per-event or ACC-model LSTM_IDM trains without it; hidden is not named
+    assert jerk("lstm_idm", options={"idm_per_step": False}) == jerk("lstm_idm", options={"cah": True}) == 0.0
+    assert jerk("lstm_idm", options={"hidden": 8}) == 30.0
+    own_config, _, own_options = benchmark._with_recipe(specs["lstm_idm"], shared, False, smooth, {})
+    saved = benchmark._run_settings(specs["lstm_idm"], tmp_path / "run", own_config, own_options, lambda s: None)[1]
+    assert saved.jerk_weight == 30.0
+    assert strict_json((tmp_path / "run/run.json").read_text())["train_config"]["jerk_weight"] == 30.0
+
+
+def test_the_lstm_idm_recipes_reach_only_the_per_step_plain_idm_model_they_were_measured_on():
+    per_step = recipe_for("lstm_idm", "headway", "history")
+    assert per_step is not None and per_step.fits({}) and per_step.fits({"hidden": 8})
+    assert recipe_for("lstm_idm", "headway", "history", options={"idm_per_step": False}) is None
+    assert recipe_for("lstm_idm", "jerk", "history", options={"cah": True}) is None
+    assert recipe_for("lstm", "headway", "history", options={"cah": True}) is not None  # it names no options
 
 
 def test_recipes_train_the_headway_edit_lstm_warm_and_knob_only(events, tmp_path):

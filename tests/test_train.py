@@ -612,6 +612,20 @@ def test_knob_safety_known_numbers():
     assert float(knob_safety(calm, leader, mask)) == 0.0  # a long gap leaves time to brake gently
 
 
+def test_a_baselines_jerk_term_adds_its_weight_times_the_mean_square_jerk_of_its_one_rollout(fhwa_windows):
+    torch.manual_seed(1)
+    model = build_model(ModelConfig("lstm_idm", hidden=8), Normalization.fit(fhwa_windows))
+    plain, smoothed = (batch_loss(model, fhwa_windows, alpha=1.0, jerk_weight=w) for w in (0.0, 4.0))
+    with torch.no_grad():
+        out = model(fhwa_windows.history, fhwa_windows.leader_speed, fhwa_windows.dt)
+    figure = float(mean_square_jerk(out.acceleration, fhwa_windows.mask, fhwa_windows.dt).mean())
+    assert figure > 0
+    rounding = 4 * torch.finfo(torch.float32).eps * float(smoothed.total.detach().abs())
+    difference = float((smoothed.total - plain.total).detach())
+    assert difference == pytest.approx(4.0 * figure, rel=1e-4, abs=rounding)
+    assert smoothed.spacing == plain.spacing and smoothed.safety == plain.safety
+
+
 @pytest.mark.parametrize("term", ["comfort_weight", "jerk_weight", "knob_safety_weight"])
 def test_the_comfort_and_knob_safety_terms_add_their_weight_times_their_figure_to_the_total(fhwa_windows, term):
     """comfort_weight: E x the extras' jerk excess over their factor-1 rollout; jerk_weight: the mean square jerk

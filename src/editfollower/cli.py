@@ -75,7 +75,10 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
     g.add_argument(
         "--jerk-weight",
         type=float,
-        help=f"weight of the mean square jerk of an Edit_ model's rollouts [m^2/s^6], 0 = off [{d.jerk_weight:g}]",
+        help=f"weight of the mean square jerk of the rollouts [m^2/s^6], 0 = off [{d.jerk_weight:g}]"
+        if single
+        else "weight of the mean square jerk of the Edit_ runs' rollouts [m^2/s^6] (a baseline takes its recipe's), "
+        f"0 = off [{d.jerk_weight:g}]",
     )
     g.add_argument(
         "--knob-safety-weight",

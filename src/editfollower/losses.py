@@ -175,7 +175,7 @@ def batch_loss(
 
     The anchor request and ``extra_requests`` requests ``anchor * U(request_range)`` per window run as one batched
     rollout (one forward pass, which DistributedDataParallel needs). A baseline runs the windows once, without
-    psi: speed + spacing MSE and safety.
+    psi: speed + spacing MSE and safety (and the jerk term where ``jerk_weight`` is set).
 
     Args:
         model: a CarFollowingModel (or DistributedDataParallel around one).
@@ -197,8 +197,9 @@ def batch_loss(
         comfort_weight: weight of :func:`jerk_excess`, the comfort of the knob's other settings (0: off; it is
             part of ``total``, not a logged term of its own).
         jerk_weight: weight of the mean square jerk [m^2/s^6] of every rollout of the batch, the factor-1 one
-            and the extras alike (0: off; part of ``total``). It keeps the knob's settings and "this driver"
-            smooth in absolute terms, where :func:`jerk_excess` only compares the settings with factor 1.
+            and the extras alike, a baseline's one rollout too (0: off; part of ``total``). It keeps the knob's
+            settings and "this driver" smooth in absolute terms, where :func:`jerk_excess` only compares the
+            settings with factor 1.
         knob_safety_weight: weight of :func:`knob_safety` of the extra requests' rollouts (0: off; part of
             ``total``): their safety per window, with late braking, on top of the mean safety penalty.
     """
@@ -210,8 +211,11 @@ def batch_loss(
         out = model(batch.history, batch.leader_speed, dt)
         speed, spacing = masked_mse(out.speed, batch.speed, mask), masked_mse(out.gap, batch.gap, mask)
         safety = safety_penalty(out, mask)
+        total = speed + spacing + SAFETY_WEIGHT * safety
+        if jerk_weight:
+            total = total + jerk_weight * mean_square_jerk(out.acceleration, mask, dt).mean()
         zero = speed.new_zeros(())
-        return LossTerms(speed + spacing + SAFETY_WEIGHT * safety, speed, spacing, zero, zero, safety, zero)
+        return LossTerms(total, speed, spacing, zero, zero, safety, zero)
     requests = psi_requests(request_anchor(core, batch, anchor, mode, smooth), extra_requests, request_range, generator)
     repeat = 1 + extra_requests
     history = batch.history.repeat(repeat, 1, 1)

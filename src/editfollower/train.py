@@ -108,8 +108,9 @@ class TrainConfig:
         None: a fresh initialisation. A config, not an argument of :func:`train`, because it decides the numbers.
         comfort_weight: weight of the knob settings' comfort term (:func:`~editfollower.losses.jerk_excess`:
         an extra request's rollout at most ``knob.COMFORT_JERK_RATIO_MAX`` times as jerky as its factor-1
-        rollout; 0 = off). jerk_weight: weight of the mean square jerk of every rollout of an ``Edit_`` model's
-        batch (:func:`~editfollower.physics.mean_square_jerk`, [m^2/s^6]; 0 = off). knob_only: with
+        rollout; 0 = off). jerk_weight: weight of the mean square jerk of every rollout of the batch, a
+        baseline's as well as an ``Edit_`` model's (:func:`~editfollower.physics.mean_square_jerk`, [m^2/s^6];
+        0 = off). knob_only: with
         ``warm_start`` only: only the psi weights learn (:func:`~editfollower.warm_start.train_knob_only`), so a
         relative model drives exactly as its baseline at factor 1. knob_safety_weight: weight of the extra
         requests' safety per window (:func:`~editfollower.losses.knob_safety`, with late braking; 0 = off).
@@ -156,7 +157,6 @@ class TrainConfig:
         "anchor",
         "warm_start",
         "comfort_weight",
-        "jerk_weight",
         "knob_only",
         "knob_safety_weight",
     )

@@ -35,9 +35,10 @@ Choices:
   (:func:`~editfollower.warm_start.warm_start`), which the plan trains first; the path goes into the run's
   TrainConfig. Under shards, an ``Edit_`` run whose baseline another shard trains waits for it (the plan's order
   makes every wait one on an earlier run, so shards never wait on each other in a circle).
-- Recipes (:data:`~editfollower.experiments.recipes.RECIPES`): the leak-free ``Edit_`` runs of a model whose
-  aims the shared settings miss train with that model's measured recipe on top of them (a warm start included);
-  ``recipes={}`` trains every run with the shared settings.
+- Recipes (:data:`~editfollower.experiments.recipes.RECIPES`): the leak-free runs of a model whose aims the
+  shared settings miss train with that model's measured recipe on top of them (a warm start included);
+  ``recipes={}`` trains every run with the shared settings. A baseline takes no jerk term from the shared
+  settings (the comfort terms are the ``Edit_`` runs'), only from its recipe.
 """
 
 from __future__ import annotations
@@ -349,14 +350,40 @@ def _check_finished(run_dir: Path, spec: RunSpec, fingerprint: str, base_config:
 
 
 def _with_recipe(
-    spec: RunSpec, base_config: TrainConfig, warm_start: bool, recipes: dict[tuple[str, str], Recipe]
+    spec: RunSpec,
+    base_config: TrainConfig,
+    warm_start: bool,
+    recipes: dict[tuple[str, str | None], Recipe],
+    options: dict[str, Any],
 ) -> tuple[TrainConfig, bool, dict[str, Any]]:
-    """The shared training config, the warm start and the extra ModelConfig fields of ``spec``: this invocation's,
-    with the run's recipe (:func:`~editfollower.experiments.recipes.recipe_for`) on top where it has one."""
-    recipe = recipe_for(spec.name, spec.metric, base_config.anchor, recipes)
+    """The shared training config, the warm start and the extra ModelConfig fields of ``spec``: this invocation's
+    (``options``: its ModelConfig fields), with the run's recipe
+    (:func:`~editfollower.experiments.recipes.recipe_for`) on top where it has one. A baseline takes no jerk term
+    from the invocation (the shared comfort terms are the Edit_ runs'), only from its recipe."""
+    if not spec.conditioned:
+        base_config = dataclasses.replace(base_config, jerk_weight=TrainConfig.jerk_weight)
+    recipe = recipe_for(spec.name, spec.metric, base_config.anchor, recipes, _own_options(spec, options))
     if recipe is None:
         return base_config, warm_start, {}
     return dataclasses.replace(base_config, **recipe.train), warm_start or recipe.warm_start, dict(recipe.model)
+
+
+def _own_options(spec: RunSpec, options: dict[str, Any]) -> dict[str, Any]:
+    """The ModelConfig fields of ``options`` that ``spec``'s architecture reads (:data:`ARCHITECTURE_OPTIONS`)."""
+    return {k: v for k, v in options.items() if spec.name in ARCHITECTURE_OPTIONS.get(k, (spec.name,))}
+
+
+def _recipe_lines(
+    models: Sequence[str],
+    metrics: Sequence[str],
+    anchor: str,
+    recipes: dict[tuple[str, str | None], Recipe],
+    options: dict[str, Any],
+) -> tuple[str, ...]:
+    """``"Edit_LSTM (headway): warm start, ..."`` for every run of the plan that trains with a recipe."""
+    specs = [RunSpec(name, metric, 0) for name in models for metric in (None, *metrics)]
+    found = [(s, recipe_for(s.name, s.metric, anchor, recipes, _own_options(s, options))) for s in specs]
+    return tuple(f"{s.label}: {recipe.describe()}" for s, recipe in found if recipe is not None)
 
 
 def _run_settings(
@@ -375,7 +402,7 @@ def _run_settings(
     if spec_path.is_file():
         saved = _read_json(spec_path)
         return ModelConfig.from_dict(saved["model_config"]), TrainConfig.from_dict(saved["train_config"])
-    own = {k: v for k, v in options.items() if spec.name in ARCHITECTURE_OPTIONS.get(k, (spec.name,))}
+    own = _own_options(spec, options)
     model_config = ModelConfig(spec.name, conditioned=spec.conditioned, metric=spec.metric, **own)
     config = dataclasses.replace(base_config, seed=spec.seed, split_seed=spec.seed, budget_minutes=share(spec))
     if warm_start and spec.conditioned:
@@ -488,7 +515,7 @@ def run_benchmark(
     shard: tuple[int, int] | None = None,
     first_seed: int = 0,
     warm_start: bool = False,
-    recipes: dict[tuple[str, str], Recipe] | None = None,
+    recipes: dict[tuple[str, str | None], Recipe] | None = None,
 ) -> BenchmarkResult:
     """Train and evaluate every run of :func:`plan_runs` into ``out`` and write the tables.
 
@@ -512,8 +539,8 @@ def run_benchmark(
         first_seed: the first split seed.
         warm_start: each Edit_ run starts from its same-seed baseline (see the module docstring); a run started
             by an earlier invocation keeps the start its ``run.json`` says.
-        recipes: (architecture, metric) -> the recipe its leak-free Edit_ runs train with on top of
-            ``train_config`` (None: :data:`~editfollower.experiments.recipes.RECIPES`; ``{}``: none).
+        recipes: (architecture, metric) -> the recipe its leak-free runs train with on top of ``train_config``
+            (metric None: the baseline; None: :data:`~editfollower.experiments.recipes.RECIPES`; ``{}``: none).
 
     Returns:
         The records of every run of the plan done so far (by any shard), the files written, and the counts.
@@ -538,12 +565,7 @@ def run_benchmark(
         shared,
         options,
         warm_start,
-        tuple(
-            f"{RunSpec(name, metric, 0).label}: {recipe.describe()}"
-            for name in models
-            for metric in metrics
-            if (recipe := recipe_for(name, metric, base_config.anchor, recipes)) is not None
-        ),
+        _recipe_lines(models, metrics, base_config.anchor, recipes, options),
     )
     trained = skipped = evaluated = 0
     pending = [spec for spec in mine if not _finished(out / "runs" / spec.run_id)]
@@ -564,7 +586,7 @@ def run_benchmark(
             continue
         run_dir = out / "runs" / spec.run_id
         prefix = f"[{i:{len(str(len(runs)))}d}/{len(runs)}] seed {spec.seed} {spec.label}"
-        own_config, own_warm_start, own_options = _with_recipe(spec, base_config, warm_start, recipes)
+        own_config, own_warm_start, own_options = _with_recipe(spec, base_config, warm_start, recipes, options)
         if _finished(run_dir):
             log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, own_config, own_warm_start)}")
             skipped += 1

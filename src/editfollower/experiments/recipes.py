@@ -1,5 +1,10 @@
-"""The benchmark's per-model recipes: the settings an ``Edit_`` run of one (architecture, psi metric) trains with
-on top of the benchmark's shared ones, where the shared settings were measured to miss that model's aims.
+"""The benchmark's per-model recipes: the settings a run of one (architecture, psi metric) trains with on top of
+the benchmark's shared ones, where the shared settings were measured to miss that model's aims.
+
+A baseline reads only the shared settings that are not the ``Edit_`` runs' (the comfort terms, ``jerk_weight``
+among them, are theirs) and its own recipe (key ``(architecture, None)``), of which there is none today: a jerk
+term makes the per-step LSTM_IDM baseline beat IDM, but its Edit_ models then miss their knob and comfort aims
+(docs/results.md, "A jerk term for the per-step LSTM_IDM baseline").
 
 Each recipe is what docs/results.md measured over the split seeds: with the shared (cold, free) settings the
 headway ``Edit_LSTM``, ``Edit_Transformer`` and per-step ``Edit_LSTM_IDM`` pay for their knob at factor 1 (and
@@ -14,8 +19,10 @@ per-event ACC-model LSTM_IDM) meet the aims without one.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
+
+from editfollower.models import ModelConfig
 
 
 @dataclass(frozen=True)
@@ -25,11 +32,20 @@ class Recipe:
     Attributes:
         train: :class:`~editfollower.train.TrainConfig` fields. model: :class:`~editfollower.models.ModelConfig`
         fields. warm_start: start from the same-seed baseline's kept checkpoint (the benchmark trains it first).
+        measured_on: ModelConfig fields of the architecture the recipe was measured on; a run built with other
+        values (the benchmark's ``--per-event`` or ``--cah``) trains without it.
     """
 
     train: Mapping[str, Any]
     model: Mapping[str, Any] = field(default_factory=dict)
     warm_start: bool = False
+    measured_on: Mapping[str, Any] = field(default_factory=dict)
+
+    def fits(self, options: Mapping[str, Any]) -> bool:
+        """Whether a run with the ModelConfig fields ``options`` (the rest at their defaults) is what the recipe
+        was measured on."""
+        defaults = {f.name: f.default for f in fields(ModelConfig)}
+        return all(options.get(k, defaults[k]) == v for k, v in self.measured_on.items())
 
     def describe(self) -> str:
         """``warm start, request=relative, knob_only=True, ...``: one line for the benchmark's header."""
@@ -53,30 +69,39 @@ COMFORT_TERMS: dict[str, Any] = {"comfort_weight": 1.0, "jerk_weight": 10.0}
 KNOB_ONLY: dict[str, Any] = {"knob_only": True, **COMFORT_TERMS}
 
 
-def knob_only(**train: Any) -> Recipe:
-    """The one shape every recipe has today: warm from the baseline, only the psi weights learning, the request
+#: The architecture the LSTM_IDM recipes were measured on: per step, plain IDM (the benchmark's defaults).
+PER_STEP_LSTM_IDM: dict[str, Any] = {"idm_per_step": True, "cah": False}
+
+
+def knob_only(measured_on: Mapping[str, Any] | None = None, **train: Any) -> Recipe:
+    """The shape of every Edit_ recipe today: warm from the baseline, only the psi weights learning, the request
     relative to the observed style, :data:`KNOB_ONLY` with ``train`` (TrainConfig fields) over it."""
-    return Recipe({**KNOB_ONLY, **train}, {"request": "relative"}, warm_start=True)
+    return Recipe({**KNOB_ONLY, **train}, {"request": "relative"}, warm_start=True, measured_on=measured_on or {})
 
 
-#: (architecture, psi metric) -> its recipe. Every other Edit_ run trains with the shared settings.
-RECIPES: dict[tuple[str, str], Recipe] = {
+#: (architecture, psi metric) -> its recipe; psi metric None: the architecture's baseline. Every other Edit_ run
+#: trains with the shared settings, every other baseline without a jerk term.
+RECIPES: dict[tuple[str, str | None], Recipe] = {
     # 20 per window on the extra requests, drawn up to 1.75x: 0 collisions on 5 seeds (1 of 9 events without)
     ("lstm", "headway"): knob_only(knob_safety_weight=20.0, request_range=(0.5, 1.75)),
     # 0.1667 (about 1/6, the late-braking penalty at weight 1 shared over a window's six rollouts)
     ("transformer", "headway"): knob_only(knob_safety_weight=0.1667),
     # per step (the benchmark's lstm_idm): cold, it cost 1.18x at factor 1 and kept epoch 2 on two of three seeds
-    ("lstm_idm", "headway"): knob_only(),
+    ("lstm_idm", "headway"): knob_only(PER_STEP_LSTM_IDM),
     # cold, the jerk knob cost 1.5x at factor 1; knob-only at jerk weight 10 it drove 1.8x as jerky as its baseline
-    ("lstm_idm", "jerk"): knob_only(jerk_weight=100.0),
+    ("lstm_idm", "jerk"): knob_only(PER_STEP_LSTM_IDM, jerk_weight=100.0),
 }
 
 
 def recipe_for(
-    name: str, metric: str | None, anchor: str, recipes: Mapping[tuple[str, str], Recipe] = RECIPES
+    name: str,
+    metric: str | None,
+    anchor: str,
+    recipes: Mapping[tuple[str, str | None], Recipe] = RECIPES,
+    options: Mapping[str, Any] | None = None,
 ) -> Recipe | None:
-    """The recipe of an ``Edit_`` run of architecture ``name`` for ``metric`` trained with ``anchor``; None for a
-    baseline, a model without one, or the paper's recorded anchor."""
-    if metric is None or anchor != "history":
-        return None
-    return recipes.get((name, metric))
+    """The recipe of a run of architecture ``name`` for ``metric`` (None: the baseline), trained with ``anchor``
+    and the ModelConfig fields ``options``; None for a model without one, for a run on another architecture than
+    the recipe's (:meth:`Recipe.fits`) and for the paper's recorded anchor."""
+    recipe = recipes.get((name, metric)) if anchor == "history" else None
+    return recipe if recipe is not None and recipe.fits(options or {}) else None
