@@ -333,7 +333,8 @@ def test_shards_balance_the_expected_training_time():
 def test_warm_start_waits_for_the_baseline_of_another_shard(events, tmp_path, monkeypatch):
     monkeypatch.setattr(benchmark, "BASELINE_POLL_S", 0.05)
     out = tmp_path / "bench"
-    options = dict(seeds=1, models=["idm"], metrics=["headway"], train_config=TINY, progress=False, warm_start=True)
+    # speed: Edit_IDM (speed) has no recipe, so warm_start alone decides its start
+    options = dict(seeds=1, models=["idm"], metrics=["speed"], train_config=TINY, progress=False, warm_start=True)
     lines: list[str] = []
     waited: list[str] = []
     results = {}
@@ -346,11 +347,11 @@ def test_warm_start_waits_for_the_baseline_of_another_shard(events, tmp_path, mo
     while not any("waiting for its baseline" in line for line in waited):
         assert edit.is_alive()
         time.sleep(0.05)
-    assert not (out / "runs/seed0/edit_idm_headway/model.pt").exists()
+    assert not (out / "runs/seed0/edit_idm_speed/model.pt").exists()
     base = run_benchmark(events, out, shard=(1, 2), log=lines.append, **options)
     edit.join(timeout=120)
     assert not edit.is_alive() and base.trained == 1 and results["edit"].trained == 1
-    spec = strict_json((out / "runs/seed0/edit_idm_headway/run.json").read_text())
+    spec = strict_json((out / "runs/seed0/edit_idm_speed/run.json").read_text())
     assert spec["train_config"]["warm_start"] == str(out / "runs/seed0/idm/model.pt")
     assert strict_json((out / "runs/seed0/idm/run.json").read_text())["train_config"]["warm_start"] is None
     assert "their same-seed baseline (warm start)" in "\n".join(results["edit"].results().about)

@@ -11,7 +11,9 @@ headway ``Edit_LSTM``, ``Edit_Transformer`` and per-step ``Edit_LSTM_IDM`` pay f
 the Transformer with jerk); warm-started with only their psi weights learning, relative to the observed style,
 they drive as their baselines at factor 1. Their knob-safety weights differ because the one that keeps the
 LSTM's extra requests from colliding (20) stops the Transformer's knob, and the Transformer's (0.1667) does not
-keep the LSTM safe ("Collisions at 1.5x with knob-only training"). The paper's recipe (``anchor="recorded"``)
+keep the LSTM safe ("Collisions at 1.5x with knob-only training"). The acceleration and jerk ``Edit_LSTM`` and
+three ``Edit_IDM`` models cost at factor 1 when cold and keep short knobs when knob-only; warm-started with every
+weight learning they cost nothing ("Warm, every weight learning"). The paper's recipe (``anchor="recorded"``)
 takes no recipe: its tables are the paper's. Nor does the main job (``pipeline``), whose own settings (the
 per-event ACC-model LSTM_IDM) meet the aims without one.
 """
@@ -19,7 +21,7 @@ per-event ACC-model LSTM_IDM) meet the aims without one.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from editfollower.models import ModelConfig
@@ -65,18 +67,22 @@ def _text(value: Any) -> str:
 #: term at weight 1 and the mean square jerk [m^2/s^6] of every rollout at weight 10.
 COMFORT_TERMS: dict[str, Any] = {"comfort_weight": 1.0, "jerk_weight": 10.0}
 
-#: Knob-only training from the baseline, with the comfort terms.
-KNOB_ONLY: dict[str, Any] = {"knob_only": True, **COMFORT_TERMS}
+#: The architectures the IDM-driven recipes were measured on: plain IDM, per step for LSTM_IDM (the benchmark's
+#: defaults).
+PLAIN_IDM: dict[str, Any] = {"cah": False}
+PER_STEP_LSTM_IDM: dict[str, Any] = {"idm_per_step": True, **PLAIN_IDM}
 
 
-#: The architecture the LSTM_IDM recipes were measured on: per step, plain IDM (the benchmark's defaults).
-PER_STEP_LSTM_IDM: dict[str, Any] = {"idm_per_step": True, "cah": False}
+def warm(measured_on: Mapping[str, Any] | None = None, **train: Any) -> Recipe:
+    """The shape of every Edit_ recipe today: warm from the baseline, the request relative to the observed style,
+    :data:`COMFORT_TERMS` with ``train`` (TrainConfig fields) over it; every weight learns."""
+    return Recipe({**COMFORT_TERMS, **train}, {"request": "relative"}, warm_start=True, measured_on=measured_on or {})
 
 
 def knob_only(measured_on: Mapping[str, Any] | None = None, **train: Any) -> Recipe:
-    """The shape of every Edit_ recipe today: warm from the baseline, only the psi weights learning, the request
-    relative to the observed style, :data:`KNOB_ONLY` with ``train`` (TrainConfig fields) over it."""
-    return Recipe({**KNOB_ONLY, **train}, {"request": "relative"}, warm_start=True, measured_on=measured_on or {})
+    """:func:`warm` with only the psi weights learning: at factor 1 the model drives exactly as its baseline."""
+    recipe = warm(measured_on, **train)
+    return replace(recipe, train={"knob_only": True, **recipe.train})
 
 
 #: (architecture, psi metric) -> its recipe; psi metric None: the architecture's baseline. Every other Edit_ run
@@ -90,6 +96,13 @@ RECIPES: dict[tuple[str, str | None], Recipe] = {
     ("lstm_idm", "headway"): knob_only(PER_STEP_LSTM_IDM),
     # cold, the jerk knob cost 1.5x at factor 1; knob-only at jerk weight 10 it drove 1.8x as jerky as its baseline
     ("lstm_idm", "jerk"): knob_only(PER_STEP_LSTM_IDM, jerk_weight=100.0),
+    # cold, these cost 1.13x and 1.76x at factor 1 and collided (3.3 % and 6.4 %); knob-only left their knobs short
+    ("lstm", "acceleration"): warm(),
+    ("lstm", "jerk"): warm(),
+    # Edit_IDM, the reference at equal requests: cold it cost 1.26x, 1.63x and 1.10x IDM's at factor 1
+    ("idm", "acceleration"): warm(PLAIN_IDM),
+    ("idm", "jerk"): warm(PLAIN_IDM),
+    ("idm", "headway"): warm(PLAIN_IDM),
 }
 
 
