@@ -12,10 +12,10 @@ the Transformer with jerk); warm-started with only their psi weights learning, r
 they drive as their baselines at factor 1. Their knob-safety weights differ because the one that keeps the
 LSTM's extra requests from colliding (20) stops the Transformer's knob, and the Transformer's (0.1667) does not
 keep the LSTM safe ("Collisions at 1.5x with knob-only training"). The acceleration and jerk ``Edit_LSTM`` and
-three ``Edit_IDM`` models cost at factor 1 when cold and keep short knobs when knob-only; warm-started with every
-weight learning they cost nothing ("Warm, every weight learning"). The paper's recipe (``anchor="recorded"``)
-takes no recipe: its tables are the paper's. Nor does the main job (``pipeline``), whose own settings (the
-per-event ACC-model LSTM_IDM) meet the aims without one.
+three ``Edit_IDM`` models cost at factor 1 when cold (the two LSTM knobs stay short when knob-only); warm-started
+with every weight learning, only ``Edit_IDM`` (jerk) still costs, 1.19x ("Warm, every weight learning"). The
+paper's recipe (``anchor="recorded"``) takes no recipe: its tables are the paper's. Nor does the main job
+(``pipeline``), whose own settings (the per-event ACC-model LSTM_IDM) meet the aims without one.
 """
 
 from __future__ import annotations
