@@ -418,6 +418,20 @@ def test_benchmark_end_to_end_and_resume(events, tmp_path):
         and (out / "runs/seed0/idm/evaluation.json").is_file()
     )
     assert rebuild_tables(out)["table_accuracy_md"].read_text() == markdown
+    # the rebuilt tables keep the last invocation's title and settings, and say they were rebuilt, not timed
+    header = (out / "benchmark.md").read_text().split("\n\n")
+    timed = third.results()
+    assert header[0] == f"# {timed.title}" and header[0].startswith("# Benchmark: 4 runs, 1 grouped split seeds")
+    kept = [line for line in timed.about if not line.startswith("This invocation:")]
+    assert len(kept) == len(timed.about) - 1 and any(line.startswith("Shared training config: {") for line in kept)
+    minutes = sum(r["train_seconds"] for r in third.records) / 60
+    rebuilt = f"Tables rebuilt from the 4 evaluated runs in {out}; training time summed over them: {minutes:.1f} min."
+    assert header[1].splitlines() == [kept[0], rebuilt, *kept[1:]]
+    # without a readable results.json (here a truncated one) the tables are still rebuilt, under a plain title
+    (out / "results.json").write_text('{"records": [')
+    rebuild_tables(out)
+    assert (out / "benchmark.md").read_text().startswith("# Benchmark (4 runs)\n\nTables rebuilt from the 4")
+    assert strict_json((out / "results.json").read_text())["title"] == "Benchmark (4 runs)"
 
 
 def test_cli_train_and_evaluate(events, tmp_path, capsys):

@@ -62,12 +62,14 @@ from editfollower.errors import DataError, EditFollowerError
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
 from editfollower.experiments.jsonfiles import read_json, write_json
 from editfollower.experiments.recipes import RECIPES, Recipe, recipe_for
-from editfollower.experiments.records import Results, write_results
+from editfollower.experiments.records import RESULTS_JSON, Results, read_results, write_results
 from editfollower.models import ARCHITECTURE_OPTIONS, MODELS, ModelConfig
 from editfollower.tables import ARCHITECTURES
 from editfollower.train import TrainConfig, train
 from editfollower.types import Event
 
+#: How the line of ``benchmark.md`` on the invocation's time begins (:func:`rebuild_tables` replaces it).
+INVOCATION_LINE = "This invocation:"
 #: Architectures of the benchmark, in table order.
 MODEL_NAMES: tuple[str, ...] = tuple(ARCHITECTURES)
 #: Share of the time left that goes to training; the rest covers windows and evaluation.
@@ -161,7 +163,7 @@ class BenchmarkResult:
         about = (
             f"editfollower {__version__}; data fingerprint {s.fingerprint}; models {', '.join(s.models)}; "
             f"metrics {', '.join(s.metrics)}; budget {budget} min.",
-            f"This invocation: {self.seconds / 60:.1f} min wall time, {self.trained} runs trained, "
+            f"{INVOCATION_LINE} {self.seconds / 60:.1f} min wall time, {self.trained} runs trained, "
             f"{self.evaluated} evaluated, {self.skipped} skipped; "
             f"training time summed over all runs: {train_seconds / 60:.1f} min.",
             f"Shared training config: {json.dumps(s.shared_config)}",
@@ -300,9 +302,24 @@ def collect_records(out: str | Path) -> list[dict[str, Any]]:
 
 
 def rebuild_tables(out: str | Path) -> dict[str, Path]:
-    """Rebuild every table of a benchmark directory from its runs' evaluation files."""
+    """Rebuild every table of a benchmark directory from its runs' evaluation files.
+
+    The title and the settings lines are kept from the directory's last ``results.json`` (the invocation's time
+    line becomes one that says the tables were rebuilt); without a readable one the tables get a plain title."""
     records = collect_records(out)
-    return write_results(out, Results(tuple(records), f"Benchmark ({len(records)} runs, tables rebuilt from {out})"))
+    train_minutes = sum(r["train_seconds"] or 0.0 for r in records) / 60
+    rebuilt = (
+        f"Tables rebuilt from the {len(records)} evaluated runs in {out}; "
+        f"training time summed over them: {train_minutes:.1f} min."
+    )
+    try:
+        previous = read_results(Path(out) / RESULTS_JSON)
+    except EditFollowerError:  # none yet, or unreadable: rebuilding is what replaces it
+        previous = None
+    if previous is None or not previous.title:
+        return write_results(out, Results(tuple(records), f"Benchmark ({len(records)} runs)", (rebuilt,)))
+    about = tuple(rebuilt if line.startswith(INVOCATION_LINE) else line for line in previous.about)
+    return write_results(out, Results(tuple(records), previous.title, about))
 
 
 def combine_shards(out: str | Path, parts: Sequence[BenchmarkResult]) -> BenchmarkResult:
