@@ -30,6 +30,9 @@ from typing import BinaryIO
 
 from editfollower.errors import DataError
 
+#: file names of TFRecord files as the Waymo datasets release them (``*.tfrecord-00000-of-01000``, ``*.tfrecord``,
+#: gzip-compressed ``*.tfrecord.gz``)
+PATTERNS = ("*.tfrecord*",)
 _MASK_DELTA = 0xA282EAD8
 _HEADER = struct.Struct("<QI")  # length, masked crc of the length
 _FOOTER = struct.Struct("<I")  # masked crc of the data

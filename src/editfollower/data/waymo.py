@@ -44,7 +44,7 @@ import numpy as np
 from editfollower.data.common import Criteria, list_files, require_finite
 from editfollower.data.corridor import MAX_FILL_GAP, MAX_HEADING_DIFF, MAX_LATERAL_OFFSET, Tracks, extract_events
 from editfollower.data.plausibility import acceleration_spikes, check_events, check_plausible
-from editfollower.data.tfrecord import iter_records
+from editfollower.data.tfrecord import PATTERNS, iter_records
 from editfollower.data.waymo_protos import LABEL_TYPE_VEHICLE, parse
 from editfollower.errors import DataError
 from editfollower.types import Event
@@ -56,7 +56,6 @@ SDC_ID = "sdc"
 SDC_LENGTH = 5.18  # [m] Chrysler Pacifica Hybrid
 SDC_CENTER_OFFSET = 1.5  # [m] rear axle to box centre: 5.18 m / 2 minus about 1.1 m rear overhang
 SEGMENT_DURATION = 20.0  # [s] about, per segment
-PATTERNS = ("*.tfrecord*",)
 _NOT_A_FRAME = " (a Motion dataset Scenario file? use source 'waymo-motion')"
 
 

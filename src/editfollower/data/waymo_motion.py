@@ -26,7 +26,7 @@ import numpy as np
 from editfollower.data.common import Criteria, list_files
 from editfollower.data.corridor import MAX_FILL_GAP, MAX_HEADING_DIFF, MAX_LATERAL_OFFSET, Tracks, extract_events
 from editfollower.data.plausibility import check_events, check_plausible
-from editfollower.data.tfrecord import iter_records
+from editfollower.data.tfrecord import PATTERNS, iter_records
 from editfollower.data.waymo import frame_grid
 from editfollower.data.waymo_protos import TRACK_TYPE_VEHICLE, parse
 from editfollower.errors import DataError
@@ -35,7 +35,6 @@ from editfollower.types import Event
 SOURCE = "waymo-motion"
 DT = 0.1  # [s] states are 10 Hz
 SCENARIO_STATES = 91  # states per track in the standard scenarios (9.1 s)
-PATTERNS = ("*.tfrecord*",)
 _FIELDS = ("center_x", "center_y", "heading", "velocity_x", "velocity_y", "length")
 
 
