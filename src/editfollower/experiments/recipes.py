@@ -14,6 +14,9 @@ LSTM's extra requests from colliding (20) stops the Transformer's knob, and the 
 keep the LSTM safe ("Collisions at 1.5x with knob-only training"). The acceleration and jerk ``Edit_LSTM`` and
 three ``Edit_IDM`` models cost at factor 1 when cold (the two LSTM knobs stay short when knob-only); warm-started
 with every weight learning, only ``Edit_IDM`` (jerk) still costs, 1.19x ("Warm, every weight learning"). The
+per-step ``Edit_LSTM_IDM`` (speed) missed its knob cold; knob-only it needs a learning rate of 1e-2 (at 1e-3 the
+knob stayed short), and so does the jerk ``Edit_Transformer``, with the headway one's knob-safety weight
+("Knob-only at a higher learning rate"). The
 paper's recipe (``anchor="recorded"``) takes no recipe: its tables are the paper's. Nor does the main job
 (``pipeline``), whose own settings (the per-event ACC-model LSTM_IDM) meet the aims without one.
 """
@@ -92,10 +95,16 @@ RECIPES: dict[tuple[str, str | None], Recipe] = {
     ("lstm", "headway"): knob_only(knob_safety_weight=20.0, request_range=(0.5, 1.75)),
     # 0.1667 (about 1/6, the late-braking penalty at weight 1 shared over a window's six rollouts)
     ("transformer", "headway"): knob_only(knob_safety_weight=0.1667),
+    # warm with every weight learning it cost 1.75x at factor 1 (seed 0); knob-only without the safety term it
+    # collided at the extreme factors (7-27 % of events); 12 epochs met the knob aims
+    ("transformer", "jerk"): knob_only(knob_safety_weight=0.1667, lr=0.01, epochs=12),
     # per step (the benchmark's lstm_idm): cold, it cost 1.18x at factor 1 and kept epoch 2 on two of three seeds
     ("lstm_idm", "headway"): knob_only(PER_STEP_LSTM_IDM),
     # cold, the jerk knob cost 1.5x at factor 1; knob-only at jerk weight 10 it drove 1.8x as jerky as its baseline
     ("lstm_idm", "jerk"): knob_only(PER_STEP_LSTM_IDM, jerk_weight=100.0),
+    # cold, its knob missed (sweep Spearman 0.87); knob-only at the shared lr 1e-3 it stayed short (Spearman 0.86
+    # and 0.82 on two seeds), at 1e-2 it meets the knob aims
+    ("lstm_idm", "speed"): knob_only(PER_STEP_LSTM_IDM, lr=0.01),
     # cold, these cost 1.13x and 1.76x at factor 1 and collided (3.3 % and 6.4 %); knob-only left their knobs short
     ("lstm", "acceleration"): warm(),
     ("lstm", "jerk"): warm(),
