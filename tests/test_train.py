@@ -412,28 +412,35 @@ def test_training_at_various_psi_fits_the_courtesy_terms_too(fhwa_windows):
     assert history[-1]["courtesy_extra"] < 0.3 * history[0]["courtesy_extra"]
 
 
-def test_leak_free_training_fits_the_recording_at_factor_one_and_the_knob_around_it(fhwa_windows):
-    # the same Edit_lstm with anchor="history", the knob term and the hinge (no courtesy MSE in the total): on
-    # fixed requests, the factor-1 trajectory loss and the knob term both fall (measured: 3.3 -> 0.81 and
-    # 0.13 -> 0.027)
-    torch.manual_seed(0)
-    config = ModelConfig("lstm", conditioned=True, metric="speed", hidden=16)
-    model = build_model(config, Normalization.fit(fhwa_windows))
-    optimizer = torch.optim.Adam(model.parameter_groups(1e-2))
-    generator = torch.Generator().manual_seed(0)
-    options = dict(alpha=1.0, knob_weight=10.0, rank_weight=10.0, anchor="history")
-    fixed = lambda: batch_loss(  # noqa: E731
-        model, fhwa_windows, extra_requests=4, generator=torch.Generator().manual_seed(123), **options
-    ).detached()
-    first = fixed()
-    for _ in range(60):
-        terms = batch_loss(model, fhwa_windows, extra_requests=2, generator=generator, **options)
-        optimizer.zero_grad()
-        terms.total.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optimizer.step()
-    last = fixed()
-    assert last["speed"] + last["spacing"] < 0.4 * (first["speed"] + first["spacing"])
+@pytest.mark.parametrize("init_seed", [0, 1])
+def test_leak_free_training_fits_the_recording_at_factor_one_and_the_knob_around_it(fhwa_windows, init_seed):
+    """Edit_lstm with anchor="history", 60 Adam steps on fixed requests (four per window). The factor-1 trajectory
+    loss alone fits the recording (measured over four initialisations: 0.9-3.3 -> 0.01); with the knob term and
+    the hinge (no courtesy MSE in the total) the knob term falls too (0.11-0.26 -> 0.02-0.03). Fixed requests:
+    on random ones the knob term jumps by 2-5x from step to step, and where a run stands at a given step then
+    depends on the CPU's float rounding."""
+
+    def fit(knob_weight: float) -> tuple[dict, dict]:
+        torch.manual_seed(init_seed)
+        config = ModelConfig("lstm", conditioned=True, metric="speed", hidden=16)
+        model = build_model(config, Normalization.fit(fhwa_windows))
+        optimizer = torch.optim.Adam(model.parameter_groups(1e-2))
+        options = dict(alpha=1.0, knob_weight=knob_weight, rank_weight=knob_weight, anchor="history")
+        loss = lambda: batch_loss(  # noqa: E731
+            model, fhwa_windows, extra_requests=4, generator=torch.Generator().manual_seed(123), **options
+        )
+        first = loss().detached()
+        for _ in range(60):
+            terms = loss()
+            optimizer.zero_grad()
+            terms.total.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+        return first, loss().detached()
+
+    first, last = fit(knob_weight=0.0)
+    assert last["speed"] + last["spacing"] < 0.1 * (first["speed"] + first["spacing"])
+    first, last = fit(knob_weight=10.0)
     assert last["knob"] < 0.4 * first["knob"]
 
 
