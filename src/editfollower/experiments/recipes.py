@@ -13,7 +13,8 @@ they drive as their baselines at factor 1. Their knob-safety weights differ beca
 LSTM's extra requests from colliding (20) stops the Transformer's knob, and the Transformer's (0.1667) does not
 keep the LSTM safe ("Collisions at 1.5x with knob-only training"). The acceleration and jerk ``Edit_LSTM`` and
 three ``Edit_IDM`` models cost at factor 1 when cold (the two LSTM knobs stay short when knob-only); warm-started
-with every weight learning, only ``Edit_IDM`` (jerk) still costs, 1.19x ("Warm, every weight learning"). The
+with every weight learning, only ``Edit_IDM`` (jerk) still costs, 1.19x ("Warm, every weight learning"), so it
+trains knob-only: at factor 1 it is the fitted IDM, and its knob fails either way. The
 per-step ``Edit_LSTM_IDM`` (speed) missed its knob cold; knob-only it needs a learning rate of 1e-2 (at 1e-3 the
 knob stayed short), and so does the jerk ``Edit_Transformer``, with the headway one's knob-safety weight
 ("Knob-only at a higher learning rate"). The
@@ -110,7 +111,9 @@ RECIPES: dict[tuple[str, str | None], Recipe] = {
     ("lstm", "jerk"): warm(),
     # Edit_IDM, the reference at equal requests: cold it cost 1.26x, 1.63x and 1.10x IDM's at factor 1
     ("idm", "acceleration"): warm(PLAIN_IDM),
-    ("idm", "jerk"): warm(PLAIN_IDM),
+    # warm with every weight learning the jerk Edit_IDM still cost 1.19x; its knob fails either way (IDM is not
+    # steerable by the jerk psi), and knob-only its factor 1 is the fitted IDM's
+    ("idm", "jerk"): knob_only(PLAIN_IDM, lr=0.01),
     ("idm", "headway"): warm(PLAIN_IDM),
 }
 
