@@ -512,13 +512,20 @@ def test_the_lstm_idm_recipes_reach_only_the_per_step_plain_idm_model_they_were_
     assert per_step is not None and per_step.fits({}) and per_step.fits({"hidden": 8})
     assert recipe_for("lstm_idm", "headway", "history", options={"idm_per_step": False}) is None
     assert recipe_for("lstm_idm", "jerk", "history", options={"cah": True}) is None
-    speed = recipe_for("lstm_idm", "speed", "history")  # knob-only at ten times the shared learning rate
-    assert speed is not None and speed.train["knob_only"] and speed.train["lr"] == 10 * TrainConfig.lr
     assert recipe_for("lstm_idm", "speed", "history", options={"idm_per_step": False}) is None
-    jerk = recipe_for("transformer", "jerk", "history")
-    assert jerk is not None and jerk.train["knob_only"] and jerk.train["epochs"] == 12
-    assert jerk.train["knob_safety_weight"] == RECIPES[("transformer", "headway")].train["knob_safety_weight"]
     assert recipe_for("lstm", "headway", "history", options={"cah": True}) is not None  # it names no options
+
+
+def test_knob_only_recipes_at_ten_times_the_shared_learning_rate():
+    # the speed Edit_LSTM_IDM, the jerk Edit_Transformer and the jerk Edit_IDM (docs/results.md, "Knob-only at a
+    # higher learning rate"); the jerk Transformer with the headway one's knob safety, for 12 epochs
+    for key in (("lstm_idm", "speed"), ("transformer", "jerk"), ("idm", "jerk")):
+        recipe = recipe_for(*key, "history")
+        assert recipe is not None and recipe.warm_start and recipe.train["knob_only"], key
+        assert recipe.train["lr"] == 10 * TrainConfig.lr, key
+    jerk = RECIPES[("transformer", "jerk")]
+    assert jerk.train["epochs"] == 12
+    assert jerk.train["knob_safety_weight"] == RECIPES[("transformer", "headway")].train["knob_safety_weight"]
 
 
 def test_recipes_train_the_headway_edit_lstm_warm_and_knob_only(events, tmp_path):
