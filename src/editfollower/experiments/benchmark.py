@@ -158,14 +158,14 @@ class BenchmarkResult:
     def results(self) -> Results:
         """The records with the title and lines that ``benchmark.md`` and the report show above the tables."""
         s = self.setup
-        train_seconds = sum(r["train_seconds"] or 0.0 for r in self.records)
+        train_minutes = training_minutes(self.records)
         budget = s.budget_minutes if s.budget_minutes is not None else "none"
         about = (
             f"editfollower {__version__}; data fingerprint {s.fingerprint}; models {', '.join(s.models)}; "
             f"metrics {', '.join(s.metrics)}; budget {budget} min.",
             f"{INVOCATION_LINE} {self.seconds / 60:.1f} min wall time, {self.trained} runs trained, "
             f"{self.evaluated} evaluated, {self.skipped} skipped; "
-            f"training time summed over all runs: {train_seconds / 60:.1f} min.",
+            f"training time summed over all runs: {train_minutes:.1f} min.",
             f"Shared training config: {json.dumps(s.shared_config)}",
             f"Model options: {json.dumps(s.model_options) if s.model_options else 'defaults'}",
             f"Edit_ runs start from: {'their same-seed baseline (warm start)' if s.warm_start else 'a fresh init'}",
@@ -173,6 +173,11 @@ class BenchmarkResult:
         )
         title = f"Benchmark: {s.runs} runs, {s.seeds} grouped split seeds, {s.events} events"
         return Results(tuple(self.records), title, about)
+
+
+def training_minutes(records: Sequence[dict[str, Any]]) -> float:
+    """The training time [min] summed over the runs of ``records`` (a run without one counts 0)."""
+    return sum(r["train_seconds"] or 0.0 for r in records) / 60
 
 
 def check_names(models: Sequence[str], metrics: Sequence[str]) -> None:
@@ -307,10 +312,9 @@ def rebuild_tables(out: str | Path) -> dict[str, Path]:
     The title and the settings lines are kept from the directory's last ``results.json`` (the invocation's time
     line becomes one that says the tables were rebuilt); without a readable one the tables get a plain title."""
     records = collect_records(out)
-    train_minutes = sum(r["train_seconds"] or 0.0 for r in records) / 60
     rebuilt = (
         f"Tables rebuilt from the {len(records)} evaluated runs in {out}; "
-        f"training time summed over them: {train_minutes:.1f} min."
+        f"training time summed over them: {training_minutes(records):.1f} min."
     )
     try:
         previous = read_results(Path(out) / RESULTS_JSON)
