@@ -6,7 +6,11 @@ import dataclasses
 import io
 import json
 import math
+import os
 import re
+import socket
+import subprocess
+import sys
 import threading
 import time
 
@@ -358,6 +362,57 @@ def test_warm_start_waits_for_the_baseline_of_another_shard(events, tmp_path, mo
     lines.clear()
     cold = run_benchmark(events, out, log=lines.append, **{**options, "warm_start": False})
     assert cold.skipped == 2 and sum("(trained with warm_start=True)" in line for line in lines) == 1
+
+
+def _gone_pid() -> int:
+    """The pid of a process that has exited and been reaped."""
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_run_claim_is_exclusive_and_a_stale_one_is_taken_over(tmp_path):
+    run = tmp_path / "seed0" / "idm"
+    path = run / benchmark.CLAIM_FILE
+    token, holder = benchmark.claim_run(run)
+    assert token is not None and holder is None
+    # another caller of this very process (a thread, a second invocation in it) waits for it too
+    again, holder = benchmark.claim_run(run)
+    assert again is None and holder["pid"] == os.getpid() and holder["host"] == socket.gethostname()
+    benchmark.release_run(run, "not its token")
+    assert path.is_file()
+    benchmark.release_run(run, token)
+    assert not path.exists()
+    # a claim of a process that is gone is taken over; one of another host cannot be checked and holds
+    write_json(path, {"pid": _gone_pid(), "host": socket.gethostname(), "token": "old"})
+    token, holder = benchmark.claim_run(run)
+    assert token is not None and strict_json(path.read_text())["pid"] == os.getpid()
+    write_json(path, {"pid": 1, "host": socket.gethostname() + "-elsewhere", "token": "x"})
+    assert benchmark.claim_run(run)[0] is None
+    # an unreadable claim: being written now, or left by a process killed while writing it
+    path.write_text('{"pid": ')
+    assert benchmark.claim_run(run)[0] is None
+    old = time.time() - 2 * benchmark.CLAIM_UNREADABLE_S
+    os.utime(path, (old, old))
+    assert benchmark.claim_run(run)[0] is not None
+
+
+def test_benchmark_waits_for_a_run_another_process_claimed(events, tmp_path, monkeypatch):
+    monkeypatch.setattr(benchmark, "BASELINE_POLL_S", 0.05)
+    out = tmp_path / "bench"
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(1.0)"])
+    reaper = threading.Thread(target=holder.wait)
+    reaper.start()
+    write_json(out / "runs/seed0/idm" / benchmark.CLAIM_FILE, {"pid": holder.pid, "host": socket.gethostname()})
+    lines: list[str] = []
+    start = time.perf_counter()
+    result = run_benchmark(
+        events, out, seeds=1, models=["idm"], metrics=[], train_config=TINY, progress=False, log=lines.append
+    )
+    reaper.join()
+    assert any(f"claimed by process {holder.pid}" in line for line in lines)
+    assert time.perf_counter() - start >= 0.5  # it waited for the holder to end before training the run
+    assert result.trained == 1 and not (out / "runs/seed0/idm" / benchmark.CLAIM_FILE).exists()
 
 
 def test_benchmark_end_to_end_and_resume(events, tmp_path):
