@@ -23,7 +23,7 @@ from editfollower.data.split import split_events
 from editfollower.data.store import write_events
 from editfollower.discourtesy import METRICS
 from editfollower.errors import EditFollowerError
-from editfollower.experiments import benchmark
+from editfollower.experiments import benchmark, claims
 from editfollower.experiments.benchmark import (
     EPOCH_SECONDS,
     combine_shards,
@@ -373,28 +373,28 @@ def _gone_pid() -> int:
 
 def test_a_run_claim_is_exclusive_and_a_stale_one_is_taken_over(tmp_path):
     run = tmp_path / "seed0" / "idm"
-    path = run / benchmark.CLAIM_FILE
-    token, holder = benchmark.claim_run(run)
+    path = run / claims.CLAIM_FILE
+    token, holder = claims.claim_run(run)
     assert token is not None and holder is None
     # another caller of this very process (a thread, a second invocation in it) waits for it too
-    again, holder = benchmark.claim_run(run)
+    again, holder = claims.claim_run(run)
     assert again is None and holder["pid"] == os.getpid() and holder["host"] == socket.gethostname()
-    benchmark.release_run(run, "not its token")
+    claims.release_run(run, "not its token")
     assert path.is_file()
-    benchmark.release_run(run, token)
+    claims.release_run(run, token)
     assert not path.exists()
     # a claim of a process that is gone is taken over; one of another host cannot be checked and holds
     write_json(path, {"pid": _gone_pid(), "host": socket.gethostname(), "token": "old"})
-    token, holder = benchmark.claim_run(run)
+    token, holder = claims.claim_run(run)
     assert token is not None and strict_json(path.read_text())["pid"] == os.getpid()
     write_json(path, {"pid": 1, "host": socket.gethostname() + "-elsewhere", "token": "x"})
-    assert benchmark.claim_run(run)[0] is None
+    assert claims.claim_run(run)[0] is None
     # an unreadable claim: being written now, or left by a process killed while writing it
     path.write_text('{"pid": ')
-    assert benchmark.claim_run(run)[0] is None
-    old = time.time() - 2 * benchmark.CLAIM_UNREADABLE_S
+    assert claims.claim_run(run)[0] is None
+    old = time.time() - 2 * claims.CLAIM_UNREADABLE_S
     os.utime(path, (old, old))
-    assert benchmark.claim_run(run)[0] is not None
+    assert claims.claim_run(run)[0] is not None
 
 
 def test_benchmark_waits_for_a_run_another_process_claimed(events, tmp_path, monkeypatch):
@@ -403,7 +403,7 @@ def test_benchmark_waits_for_a_run_another_process_claimed(events, tmp_path, mon
     holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(1.0)"])
     reaper = threading.Thread(target=holder.wait)
     reaper.start()
-    write_json(out / "runs/seed0/idm" / benchmark.CLAIM_FILE, {"pid": holder.pid, "host": socket.gethostname()})
+    write_json(out / "runs/seed0/idm" / claims.CLAIM_FILE, {"pid": holder.pid, "host": socket.gethostname()})
     lines: list[str] = []
     start = time.perf_counter()
     result = run_benchmark(
@@ -412,7 +412,7 @@ def test_benchmark_waits_for_a_run_another_process_claimed(events, tmp_path, mon
     reaper.join()
     assert any(f"claimed by process {holder.pid}" in line for line in lines)
     assert time.perf_counter() - start >= 0.5  # it waited for the holder to end before training the run
-    assert result.trained == 1 and not (out / "runs/seed0/idm" / benchmark.CLAIM_FILE).exists()
+    assert result.trained == 1 and not (out / "runs/seed0/idm" / claims.CLAIM_FILE).exists()
 
 
 def test_benchmark_end_to_end_and_resume(events, tmp_path):

@@ -30,9 +30,9 @@ Choices:
 - Resumable: a run whose ``model.pt`` and ``evaluation.json`` exist is skipped; a run with ``train_result.json``
   is only evaluated; a run killed mid-training resumes from ``last.pt`` with the config saved in its
   ``run.json`` (so changing settings between invocations changes only runs not yet started). A directory that
-  holds results of other data is refused. A run being trained is claimed (its ``claim.json``: :func:`claim_run`),
-  so that a second invocation into the same ``out`` waits for it instead of training it at the same time; the
-  claim of a process that is gone is taken over.
+  holds results of other data is refused. A run being trained is claimed (its ``claim.json``,
+  :mod:`~editfollower.experiments.claims`), so that a second invocation into the same ``out`` waits for it
+  instead of training it at the same time; the claim of a process that is gone is taken over.
 - Warm start (``warm_start=True``): each ``Edit_`` run starts from the kept checkpoint of its same-seed baseline
   (:func:`~editfollower.warm_start.warm_start`), which the plan trains first; the path goes into the run's
   TrainConfig. Under shards, an ``Edit_`` run whose baseline another shard trains waits for it (the plan's order
@@ -48,10 +48,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import socket
 import time
-import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,6 +61,7 @@ from editfollower import __version__
 from editfollower.checkpoint import dataset_fingerprint
 from editfollower.discourtesy import METRICS
 from editfollower.errors import DataError, EditFollowerError
+from editfollower.experiments.claims import CLAIM_FILE, claim_run, release_run
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
 from editfollower.experiments.jsonfiles import read_json, write_json
 from editfollower.experiments.recipes import RECIPES, Recipe, recipe_for
@@ -280,67 +278,6 @@ PER_RUN_KEYS = ("seed", "split_seed", "budget_minutes", "warm_start")
 #: Seconds between looks for a baseline that another shard is training (``warm_start=True``), or for a run that
 #: another process has claimed.
 BASELINE_POLL_S = 5.0
-#: A run's claim: which process trains it (``{"pid", "host", "token"}``), so that two invocations sharing ``out``
-#: (overlapping plans, a shard started twice) never train one run at once.
-CLAIM_FILE = "claim.json"
-#: An unreadable claim older than this [s] is a leftover of a process killed while writing it.
-CLAIM_UNREADABLE_S = 60.0
-
-
-def _claim_holder(path: Path) -> dict[str, Any] | None:
-    """The live claim in ``path``, or None when there is none or its process is gone: a claim of this host whose
-    pid no longer runs, or one unreadable for :data:`CLAIM_UNREADABLE_S`. A claim of another host counts as live."""
-    try:
-        holder = json.loads(path.read_text())
-        pid, host = int(holder["pid"]), str(holder["host"])
-    except FileNotFoundError:
-        return None
-    except (OSError, ValueError, KeyError, TypeError):
-        try:
-            fresh = time.time() - path.stat().st_mtime < CLAIM_UNREADABLE_S
-        except FileNotFoundError:
-            return None
-        return {"pid": "?", "host": "?"} if fresh else None
-    if host != socket.gethostname():
-        return holder
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return None
-    except PermissionError:  # it runs, as another user
-        pass
-    return holder
-
-
-def claim_run(run_dir: Path) -> tuple[str | None, dict[str, Any] | None]:
-    """Try to claim ``run_dir`` for this caller: ``(token, None)`` when claimed now (give the token to
-    :func:`release_run`), ``(None, holder)`` while another live process (or thread) holds it. A stale claim is
-    taken over."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    path = run_dir / CLAIM_FILE
-    token = uuid.uuid4().hex
-    while True:
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            holder = _claim_holder(path)
-            if holder is not None:
-                return None, holder
-            path.unlink(missing_ok=True)  # stale: its process is gone
-            continue
-        with os.fdopen(fd, "w") as f:
-            json.dump({"pid": os.getpid(), "host": socket.gethostname(), "token": token}, f)
-        return token, None
-
-
-def release_run(run_dir: Path, token: str) -> None:
-    """Remove the claim of ``run_dir`` if it is still the one ``token`` made."""
-    path = run_dir / CLAIM_FILE
-    try:
-        if json.loads(path.read_text()).get("token") == token:
-            path.unlink()
-    except (OSError, ValueError, AttributeError):
-        pass
 
 
 def _wait_for_claim(run_dir: Path, say: Callable[[str], None]) -> str:
@@ -689,14 +626,10 @@ def run_benchmark(
         run_dir = out / "runs" / spec.run_id
         prefix = f"[{i:{len(str(len(runs)))}d}/{len(runs)}] seed {spec.seed} {spec.label}"
         own_config, own_warm_start, own_options = _with_recipe(spec, base_config, warm_start, recipes, options)
-        if _finished(run_dir):
-            log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, own_config, own_warm_start)}")
-            skipped += 1
-            continue
         say = lambda line, p=prefix: log(f"{p}: {line}")  # noqa: E731
-        token = _wait_for_claim(run_dir, say)
+        token = None if _finished(run_dir) else _wait_for_claim(run_dir, say)
         try:
-            if _finished(run_dir):  # by the process that held the claim
+            if _finished(run_dir):  # before, or by the process that held the claim
                 if spec in pending:
                     pending.remove(spec)
                 log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, own_config, own_warm_start)}")
@@ -714,7 +647,8 @@ def run_benchmark(
             evaluation = _evaluate(run_dir, events, training)
             evaluated += 1
         finally:
-            release_run(run_dir, token)
+            if token is not None:
+                release_run(run_dir, token)
         log(f"{prefix}: {_summary_line(training, evaluation)} [{(time.perf_counter() - start) / 60:.1f} min]")
 
     seconds = time.perf_counter() - start
