@@ -335,7 +335,7 @@ def test_shards_balance_the_expected_training_time():
 
 
 def test_warm_start_waits_for_the_baseline_of_another_shard(events, tmp_path, monkeypatch):
-    monkeypatch.setattr(benchmark, "BASELINE_POLL_S", 0.05)
+    monkeypatch.setattr(benchmark, "WAIT_POLL_S", 0.05)
     out = tmp_path / "bench"
     # speed: Edit_IDM (speed) has no recipe, so warm_start alone decides its start
     options = dict(seeds=1, models=["idm"], metrics=["speed"], train_config=TINY, progress=False, warm_start=True)
@@ -398,7 +398,7 @@ def test_a_run_claim_is_exclusive_and_a_stale_one_is_taken_over(tmp_path):
 
 
 def test_benchmark_waits_for_a_run_another_process_claimed(events, tmp_path, monkeypatch):
-    monkeypatch.setattr(benchmark, "BASELINE_POLL_S", 0.05)
+    monkeypatch.setattr(benchmark, "WAIT_POLL_S", 0.05)
     out = tmp_path / "bench"
     holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(1.0)"])
     reaper = threading.Thread(target=holder.wait)

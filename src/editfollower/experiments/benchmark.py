@@ -277,7 +277,7 @@ def _read_json(path: Path) -> dict[str, Any]:
 PER_RUN_KEYS = ("seed", "split_seed", "budget_minutes", "warm_start")
 #: Seconds between looks for a baseline that another shard is training (``warm_start=True``), or for a run that
 #: another process has claimed.
-BASELINE_POLL_S = 5.0
+WAIT_POLL_S = 5.0
 
 
 def _wait_for_claim(run_dir: Path, say: Callable[[str], None]) -> str:
@@ -289,7 +289,7 @@ def _wait_for_claim(run_dir: Path, say: Callable[[str], None]) -> str:
             f"{run_dir / CLAIM_FILE} if that process is gone)"
         )
     while token is None:
-        time.sleep(BASELINE_POLL_S)
+        time.sleep(WAIT_POLL_S)
         token, _ = claim_run(run_dir)
     return token
 
@@ -505,7 +505,7 @@ def _wait_for_baseline(config: TrainConfig, say: Callable[[str], None]) -> None:
     if not done.is_file():
         say(f"waiting for its baseline {done.parent} (trained by another shard)")
     while not done.is_file():
-        time.sleep(BASELINE_POLL_S)
+        time.sleep(WAIT_POLL_S)
 
 
 def _evaluate(run_dir: Path, events: Sequence[Event], training: dict[str, Any]) -> dict[str, Any]:
