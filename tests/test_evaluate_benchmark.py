@@ -566,7 +566,8 @@ def test_the_lstm_idm_recipes_reach_only_the_per_step_plain_idm_model_they_were_
     per_step = recipe_for("lstm_idm", "headway", "history")
     assert per_step is not None and per_step.fits({}) and per_step.fits({"hidden": 8})
     assert recipe_for("lstm_idm", "headway", "history", options={"idm_per_step": False}) is None
-    assert recipe_for("lstm_idm", "jerk", "history", options={"cah": True}) is None
+    assert recipe_for("lstm_idm", "speed", "history", options={"cah": True}) is None
+    assert recipe_for("lstm_idm", "headway", "history", options={"idm_step_correction": False}) is None
     assert recipe_for("lstm_idm", "speed", "history", options={"idm_per_step": False}) is None
     assert recipe_for("lstm", "headway", "history", options={"cah": True}) is not None  # it names no options
 

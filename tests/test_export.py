@@ -109,6 +109,10 @@ def test_onnx_closed_loop_gives_torch_accelerations_at_every_step(name, windows,
     exported = export_checkpoint(checkpoint, tmp_path / "new" / "dir" / "follower.onnx")  # directories created
     assert exported.step_path.is_file() and exported.begin_path == tmp_path / "new" / "dir" / "follower.begin.onnx"
     assert exported.begin_path.is_file()
+    step_uses_psi = config.conditioned and config.name != "idm" and config.idm_per_step  # else begin alone reads it
+    # float32 rounding: where an untrained per-step Edit_LSTM_IDM brakes at the clamp, one ulp of its request
+    # moves its torch commands by about 8e-5 m/s^2
+    atol = 2e-4 if step_uses_psi and config.name == "lstm_idm" else 1e-5
     for batch in (1, 7):  # one file, any batch size
         history, leader = windows.history[:batch], windows.leader_speed[:batch, :STEPS]
         psi = windows.psi[config.metric][:batch] * torch.linspace(0.5, 1.5, batch) if config.conditioned else None
@@ -119,8 +123,7 @@ def test_onnx_closed_loop_gives_torch_accelerations_at_every_step(name, windows,
         assert got.shape == (batch, STEPS) and np.isfinite(got).all()
         assert np.abs(got).max() <= ACCEL_LIMIT
         assert np.ptp(want) > 0.01  # a loop that actually moves, not a constant command
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
-    step_uses_psi = config.conditioned and config.name != "idm" and config.idm_per_step  # else begin alone reads it
+        np.testing.assert_allclose(got, want, rtol=0, atol=atol)
     carried = step_uses_psi and config.request == "relative"
     assert ("psi_input" in exported.state) == carried
     assert ("psi" in exported.step_inputs) == (step_uses_psi and not carried)
@@ -132,8 +135,13 @@ def test_metadata_names_model_knob_rate_and_graph_io(windows, ort, tmp_path):
     model, checkpoint = _checkpoint(config, windows, tmp_path)
     exported = export_checkpoint(checkpoint, tmp_path / "follower.onnx")
     for path, graph, inputs, outputs in (
-        (exported.step_path, "step", ["observation", "h", "c", "psi"], ["acceleration", "next_h", "next_c"]),
-        (exported.begin_path, "begin", ["history", "psi"], ["h", "c"]),
+        (
+            exported.step_path,
+            "step",
+            ["observation", "h", "c", "idm_raw", "psi"],
+            ["acceleration", "next_h", "next_c", "next_idm_raw"],
+        ),
+        (exported.begin_path, "begin", ["history", "psi"], ["h", "c", "idm_raw"]),
     ):
         meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
         assert meta["graph"] == graph
@@ -144,7 +152,7 @@ def test_metadata_names_model_knob_rate_and_graph_io(windows, ort, tmp_path):
         assert float(meta["psi_median"]) == pytest.approx(model.normalization.psi_median["speed"])
         assert meta["editfollower_version"] == __version__
         assert meta["dataset_fingerprint"] == "fp"
-        assert json.loads(meta["state"]) == ["h", "c"]
+        assert json.loads(meta["state"]) == ["h", "c", "idm_raw"]
         assert json.loads(meta["inputs"]) == inputs and json.loads(meta["outputs"]) == outputs
         assert (meta["step_file"], meta["begin_file"]) == ("follower.onnx", "follower.begin.onnx")
         session = ort.InferenceSession(str(path))

@@ -134,7 +134,7 @@ def test_followers_start_at_their_own_equilibrium(trained):
     assert np.abs(result.gap[:, -1] - result.gap[:, 0]).max() < 0.5  # and it stays there
     start = result.gap[:, 0]
     assert start.max() - start.min() > 1.0  # each psi keeps its own gap
-    assert np.allclose(result.speed[:, 0], 25.0, atol=0.05)
+    assert np.allclose(result.speed[:, 0], 25.0, atol=0.1)  # within 0.3 %: the per-step correction settles last
 
 
 @pytest.mark.parametrize("name", ["trained Edit_LSTM_IDM", "untrained Edit_LSTM"])

@@ -509,6 +509,11 @@ def test_shapes_and_every_parameter_gets_a_gradient(fhwa_windows, name, edit):
     windows = fhwa_windows.select(slice(0, 3))
     config = ModelConfig(name, conditioned=edit, metric="jerk" if edit else None, hidden=8, heads=2)
     model = build_model(config, Normalization.fit(fhwa_windows))
+    torch.manual_seed(0)
+    with torch.no_grad():  # lstm_idm's per-step corrections start at 0, and pass the cell no gradient until they move
+        for p in model.parameters():
+            if not p.any():
+                p.add_(0.01 * torch.randn_like(p))
     out = model(windows.history, windows.leader_speed, windows.dt, windows.psi["jerk"] if edit else None)
     for tensor in (out.speed, out.gap, out.acceleration, out.command):
         assert tensor.shape == windows.speed.shape == (3, 30)

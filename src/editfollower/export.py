@@ -17,8 +17,9 @@ torch in onnxruntime. The state, per model:
 
 ============================  ================================================================================
 ``lstm``                      ``h``, ``c`` (B, hidden): the decoder cell's state.
-``lstm_idm`` per step         ``h``, ``c`` (B, hidden): the decoder cell's state (it re-estimates the IDM
-                              parameters at every step).
+``lstm_idm`` per step         ``h``, ``c`` (B, hidden): the decoder cell's state; ``idm_raw`` (B, 6): the
+                              event's unsquashed IDM parameters, which each step corrects (not for a checkpoint
+                              older than the correction, which re-estimates them from ``h``).
 ``lstm_idm`` per event        ``idm_params`` (B, 6): ``[v0 m/s, T s, a m/s^2, b m/s^2, delta, s0 m]``, chosen
                               once by ``begin`` (psi acts there only: the step has no psi input).
 ``idm``                       ``idm_params`` (B, 6): the six fitted global parameters (``history`` only sets B).
@@ -193,12 +194,11 @@ class _LSTMStep(_Graph):
 
 class _LSTMIDMBegin(_Graph):
     def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        m, psi_ = self.model, self.read_psi(history, psi)
-        h, c = encode(m.encoder, m.inputs(history, psi_))
-        if m.decoder is not None:
-            return self.carry((h, c), psi_)
-        p = IDMParams.from_raw(m.raw_params(h, psi_))
-        return (torch.stack([p.v0, p.T, p.a, p.b, p.delta, p.s0], dim=-1),)
+        m = self.model
+        h, c, psi_, event_raw, params = m.begin(history, self.psi(psi))  # LSTMIDMFollower.begin
+        if m.decoder is None:
+            return (torch.stack([params.v0, params.T, params.a, params.b, params.delta, params.s0], dim=-1),)
+        return self.carry((h, c, event_raw) if m.step_head is not None else (h, c), psi_)
 
 
 class _LSTMIDMStep(_Graph):
@@ -206,11 +206,15 @@ class _LSTMIDMStep(_Graph):
         m = self.model
         if m.decoder is None:  # per event: the parameters begin chose
             (params,) = state
-            command, _ = m.step((None, None, None, _idm_params(params)), observation)  # LSTMIDMFollower.step
+            command, _ = m.step((None, None, None, None, _idm_params(params)), observation)  # LSTMIDMFollower.step
             return _bounded(command), params
-        h, c, *psi = state
-        command, (h, c, _, _) = m.step((h, c, self.psi(psi), None), observation)  # LSTMIDMFollower.step
-        return self.carry((_bounded(command), h, c), self.psi(psi))
+        if m.step_head is None:  # re-estimated per step (checkpoints older than the correction)
+            (h, c, *psi), event_raw = state, None
+        else:
+            h, c, event_raw, *psi = state
+        command, (h, c, *_) = m.step((h, c, self.psi(psi), event_raw, None), observation)  # LSTMIDMFollower.step
+        outputs = (_bounded(command), h, c) if event_raw is None else (_bounded(command), h, c, event_raw)
+        return self.carry(outputs, self.psi(psi))
 
 
 class _IDMBegin(_Graph):
@@ -331,7 +335,9 @@ def _architecture_graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Gra
     if isinstance(model, LSTMFollower):
         return _LSTMBegin(model), _LSTMStep(model), ["h", "c"]
     if isinstance(model, LSTMIDMFollower):
-        state = ["h", "c"] if model.decoder is not None else ["idm_params"]
+        state = ["idm_params"] if model.decoder is None else ["h", "c"]
+        if model.step_head is not None:  # the event's raw parameters, which every step corrects
+            state.append("idm_raw")
         return _LSTMIDMBegin(model), _LSTMIDMStep(model), state
     if isinstance(model, IDMFollower):
         return _IDMBegin(model), _IDMStep(model), ["idm_params"]

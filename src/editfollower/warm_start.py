@@ -28,7 +28,7 @@ from editfollower.errors import EditFollowerError
 from editfollower.models import CarFollowingModel, build_model
 
 #: ModelConfig fields that decide the shapes of a model's tensors: a baseline must share them.
-SHAPE_FIELDS = ("name", "hidden", "layers", "decoder_layers", "heads", "idm_per_step")
+SHAPE_FIELDS = ("name", "hidden", "layers", "decoder_layers", "heads", "idm_per_step", "idm_step_correction")
 #: The Edit_ model's own psi standardization (a baseline holds 0 and 1): never copied.
 PSI_BUFFERS = frozenset({"psi_mean", "psi_std"})
 #: The input standardization: a baseline fitted on other training windows would drive another function.
@@ -45,8 +45,9 @@ def warm_start(model: CarFollowingModel, baseline: CarFollowingModel) -> None:
 
     Raises:
         EditFollowerError: ``model`` is not an Edit_ model, ``baseline`` is not a baseline, they differ in
-        architecture (name, hidden size, layers, heads, ``idm_per_step``), or the baseline's input
-        standardization differs (trained on other windows: another split, data or ``max_windows``).
+        architecture (name, hidden size, layers, heads, ``idm_per_step``, ``idm_step_correction``), or the
+        baseline's input standardization differs (trained on other windows: another split, data or
+        ``max_windows``).
     """
     if not model.config.conditioned or baseline.config.conditioned:
         raise EditFollowerError(

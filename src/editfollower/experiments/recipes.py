@@ -2,9 +2,9 @@
 the benchmark's shared ones, where the shared settings were measured to miss that model's aims.
 
 A baseline reads only the shared settings that are not the ``Edit_`` runs' (the comfort terms, ``jerk_weight``
-among them, are theirs) and its own recipe (key ``(architecture, None)``), of which there is none today: a jerk
-term makes the per-step LSTM_IDM baseline beat IDM, but its Edit_ models then miss their knob and comfort aims
-(docs/results.md, "A jerk term for the per-step LSTM_IDM baseline").
+among them, are theirs) and its own recipe (key ``(architecture, None)``), of which there is none today: the
+per-step LSTM_IDM baseline, which corrects the event's IDM parameters per step, beats IDM without one
+(docs/results.md, "The per-step LSTM_IDM corrects the event's parameters").
 
 Each recipe is what docs/results.md measured over the split seeds: with the shared (cold, free) settings the
 headway ``Edit_LSTM``, ``Edit_Transformer`` and per-step ``Edit_LSTM_IDM`` pay for their knob at factor 1 (and
@@ -17,9 +17,10 @@ with every weight learning, only ``Edit_IDM`` (jerk) still costs, 1.19x ("Warm, 
 trains knob-only: at factor 1 it is the fitted IDM, and its knob fails either way. The
 per-step ``Edit_LSTM_IDM`` (speed) missed its knob cold; knob-only it needs a learning rate of 1e-2 (at 1e-3 the
 knob stayed short), and so does the jerk ``Edit_Transformer``, with the headway one's knob-safety weight
-("Knob-only at a higher learning rate"). The
-paper's recipe (``anchor="recorded"``) takes no recipe: its tables are the paper's. Nor does the main job
-(``pipeline``), whose own settings (the per-event ACC-model LSTM_IDM) meet the aims without one.
+("Knob-only at a higher learning rate"). The acceleration and jerk ``Edit_LSTM_IDM`` train cold ("The per-step
+LSTM_IDM corrects the event's parameters"). The paper's recipe (``anchor="recorded"``) takes no recipe: its
+tables are the paper's. Nor does the main job (``pipeline``), whose own settings (the per-event ACC-model
+LSTM_IDM) meet the aims without one.
 """
 
 from __future__ import annotations
@@ -71,10 +72,10 @@ def _text(value: Any) -> str:
 #: term at weight 1 and the mean square jerk [m^2/s^6] of every rollout at weight 10.
 COMFORT_TERMS: dict[str, Any] = {"comfort_weight": 1.0, "jerk_weight": 10.0}
 
-#: The architectures the IDM-driven recipes were measured on: plain IDM, per step for LSTM_IDM (the benchmark's
-#: defaults).
+#: The architectures the IDM-driven recipes were measured on: plain IDM, per step (correcting) for LSTM_IDM (the
+#: benchmark's defaults).
 PLAIN_IDM: dict[str, Any] = {"cah": False}
-PER_STEP_LSTM_IDM: dict[str, Any] = {"idm_per_step": True, **PLAIN_IDM}
+PER_STEP_LSTM_IDM: dict[str, Any] = {"idm_per_step": True, "idm_step_correction": True, **PLAIN_IDM}
 
 
 def warm(measured_on: Mapping[str, Any] | None = None, **train: Any) -> Recipe:
@@ -100,11 +101,12 @@ RECIPES: dict[tuple[str, str | None], Recipe] = {
     # collided at the extreme factors (7-27 % of events); 12 epochs met the knob aims
     ("transformer", "jerk"): knob_only(knob_safety_weight=0.1667, lr=0.01, epochs=12),
     # per step (the benchmark's lstm_idm): cold, it cost 1.18x at factor 1 and kept epoch 2 on two of three seeds
+    # (re-estimating form); knob-only, Spearman 1.00 on 3 of 3 seeds (correcting form)
     ("lstm_idm", "headway"): knob_only(PER_STEP_LSTM_IDM),
-    # cold, the jerk knob cost 1.5x at factor 1; knob-only at jerk weight 10 it drove 1.8x as jerky as its baseline
-    ("lstm_idm", "jerk"): knob_only(PER_STEP_LSTM_IDM, jerk_weight=100.0),
     # cold, its knob missed (sweep Spearman 0.87); knob-only at the shared lr 1e-3 it stayed short (Spearman 0.86
-    # and 0.82 on two seeds), at 1e-2 it meets the knob aims
+    # and 0.82 on two seeds), at 1e-2 it meets the knob aims (re-estimating form; correcting: Spearman 0.93);
+    # the acceleration and jerk Edit_LSTM_IDM train cold: knob-only their knobs stayed short (0.15-0.85), warm
+    # with every weight learning they cost more than cold
     ("lstm_idm", "speed"): knob_only(PER_STEP_LSTM_IDM, lr=0.01),
     # cold, these cost 1.13x and 1.76x at factor 1 and collided (3.3 % and 6.4 %); knob-only left their knobs short
     ("lstm", "acceleration"): warm(),

@@ -9,14 +9,16 @@ the CPU their bookkeeping costs more than their arithmetic. Here the horizon run
 - the IDM's derivatives depend on the forward alone, so they are taken for all steps at once by autograd
   through :func:`~editfollower.physics.idm_acceleration` itself on (F, B) tensors (:func:`idm_derivatives`):
   the IDM is written once, and its guards pass gradients exactly as in the plain loop;
-- the decoder cell, trunk and heads are chained by hand per step (:class:`DecoderStep`).
+- the decoder cell and the correction heads are chained by hand per step (:class:`DecoderStep`); the event's
+  parameters (the encoder and its heads) stay under autograd and take the summed gradient of their corrections.
 
-Inference (:class:`LSTMIDMInference`): the decoder cell, trunk and heads in
+Inference (:class:`LSTMIDMInference`): the decoder cell and the correction heads in
 :class:`~editfollower.fastpath.lstm.InferenceCell`'s transposed layout, the IDM
 :func:`~editfollower.physics.idm_acceleration` itself.
 
 Both give the plain modules' numbers to float rounding (tests/test_physics_speed_equivalence.py). Per-event
-``lstm_idm`` (``idm_per_step=False``) declines both: its horizon is the IDM alone.
+``lstm_idm`` (``idm_per_step=False``) declines both (its horizon is the IDM alone), and so does a per-step model
+that re-estimates its parameters (``idm_step_correction=False``, checkpoints older than the correction).
 """
 
 from __future__ import annotations
@@ -26,7 +28,6 @@ from torch import Tensor
 
 from editfollower import fastpath
 from editfollower.fastpath.lstm import InferenceCell, cell_weights
-from editfollower.models.lstm import encode
 from editfollower.models.lstm_idm import N_IDM, LSTMIDMFollower
 from editfollower.physics import IDM_BOUNDS, IDMParams, Rollout, advance, idm_acceleration
 from editfollower.types import N_STATE_FEATURES, Feature
@@ -94,43 +95,44 @@ def _cell_backward(act: Tensor, c_prev: Tensor, tanh_c: Tensor, d_h: Tensor, d_c
 
 
 class DecoderStep:
-    """:meth:`LSTMIDMFollower.step` (per step) with a hand-chained backward, driven by :class:`ClosedLoop`.
+    """:meth:`LSTMIDMFollower.step` (per step, correcting) with a hand-chained backward, driven by
+    :class:`ClosedLoop`.
 
-    Its arithmetic regrouped: psi's columns of the cell and trunk weights, constant over the horizon, are folded
-    into per-rollout biases, and the parameter heads (``param_head`` stacked with ``slope_head`` for ``Edit_``)
+    Its arithmetic regrouped: psi's column of the cell weights, constant over the horizon, is folded into
+    per-rollout biases, and the correction heads (``step_head`` stacked with ``step_slope_head`` for ``Edit_``)
     run transposed so that each IDM parameter is a contiguous row.
 
     Attributes:
-        inputs: the tensors the horizon depends on, in :meth:`gradients`' order: h0, c0 (B, D), the cell's
-            weight_ih, weight_hh, bias_ih, bias_hh, the trunk's weight and bias, then each head's weight and bias.
+        inputs: the tensors the horizon depends on, in :meth:`gradients`' order: h0, c0 (B, D), the event's raw
+            parameters (B, 6), the cell's weight_ih, weight_hh, bias_ih, bias_hh, then each head's weight and
+            bias.
     """
 
-    def __init__(self, model: LSTMIDMFollower, h0: Tensor, c0: Tensor, z: Tensor | None) -> None:
-        """h0, c0: (B, D) encoder state; z: (B,) standardized psi (None: baseline)."""
-        cell, trunk = model.decoder, model.trunk[0]
-        heads = [model.param_head] + ([model.slope_head] if z is not None else [])
-        self.inputs = (h0, c0, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh, trunk.weight, trunk.bias)
+    def __init__(self, model: LSTMIDMFollower, h0: Tensor, c0: Tensor, event_raw: Tensor, z: Tensor | None) -> None:
+        """h0, c0: (B, D) encoder state; event_raw: (B, 6) the event's raw IDM parameters; z: (B,) standardized
+        psi (None: baseline)."""
+        cell = model.decoder
+        heads = [model.step_head] + ([model.step_slope_head] if z is not None else [])
+        self.inputs = (h0, c0, event_raw, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
         self.inputs += tuple(t for head in heads for t in (head.weight, head.bias))
         self.mean, self.std = model.state_mean, model.state_std
         self.coolness = model.config.coolness
-        d = h0.shape[1]
         self.z = z
         with torch.no_grad():
             self.w_x = cell.weight_ih[:, :N_STATE_FEATURES].detach()  # (4D, 4)
             self.w_hh = cell.weight_hh.detach()  # (4D, D)
-            self.w_trunk = trunk.weight[:, :d].detach()  # (D, D)
-            self.w_x_t, self.w_hh_t, self.w_trunk_t = self.w_x.t(), self.w_hh.t(), self.w_trunk.t()
+            self.w_x_t, self.w_hh_t = self.w_x.t(), self.w_hh.t()
             self.w_head = torch.cat([head.weight for head in heads])  # (6 or 12, D)
             self.b_head = torch.cat([head.bias for head in heads]).unsqueeze(1)  # (6 or 12, 1)
+            self.event = event_raw.detach().t()  # (6, B)
             gate_bias = cell.bias_ih + cell.bias_hh
             if z is None:
-                self.gate_bias, self.trunk_bias = gate_bias, trunk.bias.detach()
-            else:  # psi's columns times psi
+                self.gate_bias = gate_bias
+            else:  # psi's column times psi
                 self.gate_bias = torch.addr(gate_bias.expand(len(z), -1), z, cell.weight_ih[:, N_STATE_FEATURES])
-                self.trunk_bias = torch.addr(trunk.bias.expand(len(z), -1), z, trunk.weight[:, d])
             self.lo, self.scale = _bounds(h0)
             self.h, self.c = h0.detach(), c0.detach()
-        self.saved: list[tuple[Tensor, ...]] = []  # per step: x, h_prev, gate activations, c_prev, tanh c, h, features
+        self.saved: list[tuple[Tensor, ...]] = []  # per step: x, h_prev, gate activations, c_prev, tanh c, h
         self.observations: list[Tensor] = []
         self.sigmoids: list[Tensor] = []
         self.d_obs_idm: Tensor | None = None  # set when the backward starts
@@ -142,13 +144,13 @@ class DecoderStep:
         gates = torch.addmm(self.gate_bias, x, self.w_x_t).addmm_(self.h, self.w_hh_t)
         h_prev, c_prev = self.h, self.c
         self.c, tanh_c, self.h = _cell_forward(gates, c_prev)
-        features = torch.addmm(self.trunk_bias, self.h, self.w_trunk_t).tanh_()  # (B, D)
-        raw = torch.addmm(self.b_head, self.w_head, features.t())  # (6 or 12, B)
-        if self.z is not None:  # param_head + z slope_head
-            raw = torch.addcmul(raw[:N_IDM], self.z, raw[N_IDM:])
+        correction = torch.addmm(self.b_head, self.w_head, self.h.t())  # (6 or 12, B)
+        raw = self.event + correction[:N_IDM]  # the event's parameters + step_head
+        if self.z is not None:  # + z step_slope_head
+            raw.addcmul_(self.z, correction[N_IDM:])
         sig = raw.sigmoid_()
         params = IDMParams(*sig.mul(self.scale).add_(self.lo).unbind(0))  # IDMParams.from_raw
-        self.saved.append((x, h_prev, gates, c_prev, tanh_c, self.h, features))
+        self.saved.append((x, h_prev, gates, c_prev, tanh_c, self.h))
         self.observations.append(observation)
         self.sigmoids.append(sig)
         gap, v_follower, v_leader = _observed(observation)
@@ -160,28 +162,25 @@ class DecoderStep:
         params = sig * self.scale.unsqueeze(2) + self.lo.unsqueeze(2)  # the forward's parameters, op for op
         d_params, self.d_obs_idm = idm_derivatives(torch.stack(self.observations), params, self.coolness)
         d_raw = d_params * ((1.0 - sig) * sig * self.scale.unsqueeze(2))  # through the squash
-        self.d_head = d_raw if self.z is None else torch.cat([d_raw, d_raw * self.z])  # [param | slope] head
+        self.d_head = d_raw if self.z is None else torch.cat([d_raw, d_raw * self.z])  # [step | step slope] head
+        self.d_event_raw = torch.zeros_like(d_raw[:, 0])  # (6, B): each step's raw parameters are the event's + ...
         self.observations, self.sigmoids = [], []
         self.lam_h, self.lam_c = torch.zeros_like(self.h), torch.zeros_like(self.c)
-        gate, unit = self.w_x[:, 0], self.w_trunk[:, 0]
-        self.grads = [torch.zeros_like(w) for w in (self.w_x, gate, gate, self.w_hh, self.w_trunk, unit, unit)]
+        gate = self.w_x[:, 0]
+        self.grads = [torch.zeros_like(w) for w in (self.w_x, gate, gate, self.w_hh)]
         self.grads += [torch.zeros_like(self.w_head), torch.zeros_like(self.d_head[:, 0])]
 
     def backward(self, k: int, d_command: Tensor) -> Tensor:
         """(B,) dL / d command of step k (called for k = F-1 ... 0) -> (B, 4) dL / d its observation."""
         if self.d_obs_idm is None:  # the last step comes first
             self._start_backward()
-        x, h_prev, act, c_prev, tanh_c, h, features = self.saved.pop()
-        d_w_x, d_w_z, d_gate_bias, d_w_hh, d_w_trunk, d_w_trunk_z, d_trunk_bias, d_w_head, d_b_head = self.grads
+        x, h_prev, act, c_prev, tanh_c, h = self.saved.pop()
+        d_w_x, d_w_z, d_gate_bias, d_w_hh, d_w_head, d_b_head = self.grads
         d_head = self.d_head[:, k] * d_command  # (6 or 12, B)
-        d_w_head.addmm_(d_head, features)
+        self.d_event_raw += d_head[:N_IDM]
+        d_w_head.addmm_(d_head, h)
         d_b_head += d_head  # summed over the batch once, in gradients()
-        d_u = torch.mm(d_head.t(), self.w_head).mul_(1.0 - features * features)  # (B, D) trunk pre-activation
-        d_w_trunk.addmm_(d_u.t(), h)
-        d_trunk_bias += d_u.sum(0)
-        if self.z is not None:
-            d_w_trunk_z.addmv_(d_u.t(), self.z)
-        d_h = torch.addmm(self.lam_h, d_u, self.w_trunk)
+        d_h = torch.addmm(self.lam_h, d_head.t(), self.w_head)
         d_gates, self.lam_c = _cell_backward(act, c_prev, tanh_c, d_h, self.lam_c)
         d_w_hh.addmm_(d_gates.t(), h_prev)
         d_w_x.addmm_(d_gates.t(), x)
@@ -194,16 +193,16 @@ class DecoderStep:
 
     def gradients(self) -> tuple[Tensor, ...]:
         """Gradients of :attr:`inputs`, after ``backward(0, ...)``."""
-        d_w_x, d_w_z, d_gate_bias, d_w_hh, d_w_trunk, d_w_trunk_z, d_trunk_bias, d_w_head, d_b_head = self.grads
+        d_w_x, d_w_z, d_gate_bias, d_w_hh, d_w_head, d_b_head = self.grads
         d_b_head = d_b_head.sum(1)
         if self.z is None:
-            d_w_ih, d_w_t, heads = d_w_x, d_w_trunk, (d_w_head, d_b_head)
-        else:  # psi's columns of the cell and trunk weights; param_head, then slope_head
+            d_w_ih, heads = d_w_x, (d_w_head, d_b_head)
+        else:  # psi's column of the cell weights; step_head, then step_slope_head
             d_w_ih = torch.cat([d_w_x, d_w_z.unsqueeze(1)], dim=1)
-            d_w_t = torch.cat([d_w_trunk, d_w_trunk_z.unsqueeze(1)], dim=1)
             heads = (d_w_head[:N_IDM], d_b_head[:N_IDM], d_w_head[N_IDM:], d_b_head[N_IDM:])
         # bias_ih and bias_hh get the same gradient, as two tensors (gradient clipping scales each in place)
-        return (self.lam_h, self.lam_c, d_w_ih, d_w_hh, d_gate_bias, d_gate_bias.clone(), d_w_t, d_trunk_bias, *heads)
+        d_event = self.d_event_raw.t()
+        return (self.lam_h, self.lam_c, d_event, d_w_ih, d_w_hh, d_gate_bias, d_gate_bias.clone(), *heads)
 
 
 class ClosedLoop(torch.autograd.Function):
@@ -263,53 +262,48 @@ class ClosedLoop(torch.autograd.Function):
 def lstm_idm_rollout(
     model: LSTMIDMFollower, history: Tensor, leader_speed: Tensor, dt: float, psi: Tensor | None
 ) -> Rollout | None:
-    """The registered training fast path of per-step ``lstm_idm`` (arguments as
-    :func:`~editfollower.physics.rollout`); None (the plain loop) per event, or where a gradient with respect
-    to the data is asked for."""
+    """The registered training fast path of per-step, correcting ``lstm_idm`` (arguments as
+    :func:`~editfollower.physics.rollout`); None (the plain loop) per event, for a model that re-estimates its
+    parameters per step, or where a gradient with respect to the data is asked for."""
     data_grad = history.requires_grad or leader_speed.requires_grad or (psi is not None and psi.requires_grad)
-    if model.decoder is None or data_grad:
+    if model.step_head is None or data_grad:
         return None
-    psi = model.request_input(history, psi)  # as LSTMIDMFollower.begin: the psi the network reads
-    h, c = encode(model.encoder, model.inputs(history, psi))  # the model's own encoder, under autograd
+    h, c, psi, event_raw, _ = model.begin(history, psi)  # the model's own encoder and event heads, under autograd
     z = None
     if model.config.conditioned:
         with torch.no_grad():
             z = model.standardize_psi(psi)
-    step = DecoderStep(model, h, c, z)
+    step = DecoderStep(model, h, c, event_raw, z)
     start = history[:, -1, : Feature.DV].contiguous()  # [gap, v_leader, v_follower]
     outputs = ClosedLoop.apply(step, start, leader_speed.contiguous(), float(dt), *step.inputs)
     return Rollout(*outputs)  # speed, gap, acceleration, command
 
 
 class LSTMIDMInference:
-    """:meth:`LSTMIDMFollower.begin` / ``step`` (per step) as an :class:`~editfollower.fastpath.InferenceStep`:
-    the decoder cell, trunk and heads transposed, the IDM :func:`~editfollower.physics.idm_acceleration` itself."""
+    """:meth:`LSTMIDMFollower.begin` / ``step`` (per step, correcting) as an
+    :class:`~editfollower.fastpath.InferenceStep`: the decoder cell and correction heads transposed, the IDM
+    :func:`~editfollower.physics.idm_acceleration` itself."""
 
     def __init__(self, model: LSTMIDMFollower, history: Tensor, psi: Tensor | None) -> None:
         """history (B, H, 4) raw, psi (B,) raw (None: baseline)."""
-        h, c, psi, _ = model.begin(history, psi)  # the model's own encoder, and the psi its network reads
+        h, c, psi, event_raw, _ = model.begin(history, psi)  # the model's own encoder and event heads
         self.z = model.standardize_psi(psi) if model.config.conditioned else None  # (B,) or None
         self.cell = InferenceCell(cell_weights(model.decoder), h, c, self.z)
         self.mean, self.std = model.state_mean, model.state_std
         self.coolness = model.config.coolness
-        trunk, d = model.trunk[0], h.shape[1]
-        heads = [model.param_head] + ([model.slope_head] if self.z is not None else [])
-        w_x = None  # the trunk sees h and psi, not the state x
-        if self.z is not None:
-            w_x = torch.cat([trunk.weight.new_zeros(d, N_STATE_FEATURES), trunk.weight[:, d:]], dim=1)
-        self.w_trunk = self.cell.stack(trunk.weight[:, :d], w_x, trunk.bias)
-        self.w_head = torch.cat([head.weight for head in heads]).detach()  # (6 or 12, D)
-        self.b_head = torch.cat([head.bias for head in heads]).detach().unsqueeze(1)  # (6 or 12, 1)
+        heads = [model.step_head] + ([model.step_slope_head] if self.z is not None else [])
+        weight, bias = torch.cat([head.weight for head in heads]), torch.cat([head.bias for head in heads])
+        self.w_head = self.cell.stack(weight, None, bias)  # (6 or 12, K): the heads read h alone
+        self.event = event_raw.t().contiguous()  # (6, B)
         self.lo, self.scale = _bounds(h)
-        self.features = h.new_empty(d, h.shape[0])
 
     def forward(self, k: int, observation: Tensor) -> Tensor:
         """observation (B, 4) raw -> (B,) IDM command [m/s^2] (``k`` is not needed)."""
         s = self.cell.step(observation, self.mean, self.std)
-        features = torch.mm(self.w_trunk, s, out=self.features).tanh_()  # (D, B)
-        raw = torch.addmm(self.b_head, self.w_head, features)  # (6 or 12, B)
-        if self.z is not None:  # param_head + z slope_head
-            raw = torch.addcmul(raw[:N_IDM], self.z, raw[N_IDM:])
+        correction = torch.mm(self.w_head, s)  # (6 or 12, B)
+        raw = correction[:N_IDM].add_(self.event)  # the event's parameters + step_head
+        if self.z is not None:  # + z step_slope_head
+            raw.addcmul_(self.z, correction[N_IDM:])
         params = IDMParams(*raw.sigmoid_().mul_(self.scale).add_(self.lo).unbind(0))  # IDMParams.from_raw
         gap, v_follower, v_leader = _observed(observation)
         return idm_acceleration(gap, v_follower, v_leader, params, self.coolness)
@@ -318,8 +312,9 @@ class LSTMIDMInference:
 def lstm_idm_inference(
     model: LSTMIDMFollower, history: Tensor, psi: Tensor | None, horizon: int
 ) -> LSTMIDMInference | None:
-    """The registered inference fast path of per-step ``lstm_idm``; None (the plain step) per event."""
-    if model.decoder is None:
+    """The registered inference fast path of per-step, correcting ``lstm_idm``; None (the plain step) per event
+    or for a model that re-estimates its parameters per step."""
+    if model.step_head is None:
         return None
     with torch.no_grad():
         return LSTMIDMInference(model, history, psi)

@@ -23,6 +23,7 @@ from editfollower.windows import Normalization
 #: so the CLI refuses it and the benchmark leaves it at its default).
 ARCHITECTURE_OPTIONS: dict[str, tuple[str, ...]] = {
     "idm_per_step": ("lstm_idm",),
+    "idm_step_correction": ("lstm_idm",),
     "cah": ("idm", "lstm_idm"),
 }
 #: How an Edit_ model reads a request (:attr:`ModelConfig.request`).
@@ -54,6 +55,9 @@ class ModelConfig:
             (the default) instead of once per event. Per event, the knob of the paper's speed, acceleration
             and jerk metrics is weak, because one IDM parameter set cannot change a horizon's speed variation
             in one consistent direction (figures: docs/results.md).
+        idm_step_correction: per-step ``lstm_idm`` only: the cell adds a correction to the event's parameters
+            (the default) instead of re-estimating them at every step from its own state alone. A stored per-step
+            config without the field (older than it) loads as False, the form it was trained with.
         dropout: dropout probability inside the networks.
         psi_scale: how psi is standardized for the input and the courtesy loss: ``log`` (standardized log psi,
             the default: every metric is positive and right-skewed, and a request of 0.5x should weigh the same
@@ -78,6 +82,7 @@ class ModelConfig:
     decoder_layers: int = 1
     heads: int = 4
     idm_per_step: bool = True
+    idm_step_correction: bool = True
     dropout: float = 0.0
     psi_scale: str = "log"
     cah: bool = False
@@ -115,12 +120,15 @@ class ModelConfig:
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         """Inverse of :meth:`to_dict`. A stored ``Edit_`` config without ``request`` (older than it) loads as
         ``absolute``, what it was trained with; Edit_IDM's earlier name of the field, ``idm_request``, is read as
-        ``request``. TypeError or ValueError if malformed."""
+        ``request``; a stored ``lstm_idm`` config without ``idm_step_correction`` as False. TypeError or
+        ValueError if malformed."""
         data = dict(data)
         if "idm_request" in data:
             data.setdefault("request", data.pop("idm_request"))
         elif data.get("conditioned") and "request" not in data:
             data["request"] = "absolute"
+        if data.get("name") == "lstm_idm":
+            data.setdefault("idm_step_correction", False)
         return cls(**data)
 
 

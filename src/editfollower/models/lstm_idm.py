@@ -1,11 +1,14 @@
 """``lstm_idm``: an LSTM reads the history (and psi) and sets the six IDM parameters; the IDM drives the horizon.
 
 Parameters are squashed into the physical bounds of docs/design.md (:data:`~editfollower.physics.IDM_BOUNDS`) and
-start at typical passenger-car values. By default (``idm_per_step=True``) an LSTM cell re-estimates them at every
-horizon step from what the follower observes; ``idm_per_step=False`` keeps one parameter set for the whole
-horizon (an interpretable driver, but a weak knob for the paper's metrics: see ModelConfig). Either way
-:func:`~editfollower.physics.idm_acceleration` itself, with its guards, produces every acceleration, so its
-interaction term always brakes for a closing gap.
+start at typical passenger-car values. The encoder's final state sets one parameter set per event. By default
+(``idm_per_step=True``) an LSTM cell then runs along the horizon and adds a correction to those parameters at every
+step from what the follower observes; the correction starts at zero, so an untrained per-step model drives as the
+per-event one, and the cell only has to learn how the driver departs from the event's parameters (fitting the
+parameters from scratch at every step overfits the few training events: docs/results.md). ``idm_per_step=False``
+keeps the event's parameter set for the whole horizon (an interpretable driver, but a weak knob for the paper's
+metrics: see ModelConfig). Either way :func:`~editfollower.physics.idm_acceleration` itself, with its guards,
+produces every acceleration, so its interaction term always brakes for a closing gap.
 """
 
 from __future__ import annotations
@@ -39,9 +42,18 @@ class LSTMIDMFollower(CarFollowingModel):
         # Edit_: raw parameters move linearly with the standardized request, with an event-dependent slope,
         # so the knob acts on the driver the history shows rather than having to be rediscovered per event
         self.slope_head = nn.Linear(hidden, N_IDM) if config.conditioned else None
+        # per step: the cell's state -> a correction (B, 6) of the event's raw parameters, and for Edit_ its slope
+        # in the request, so that the knob can act on each step's parameters too
+        correcting = config.idm_per_step and config.idm_step_correction
+        self.step_head = nn.Linear(hidden, N_IDM) if correcting else None
+        self.step_slope_head = nn.Linear(hidden, N_IDM) if correcting and config.conditioned else None
         with torch.no_grad():  # start at the typical IDM: the network learns deviations from it
             self.param_head.weight.mul_(0.1)
             self.param_head.bias.copy_(IDMParams.raw_from_values(IDM_DEFAULTS))
+            for head in (self.step_head, self.step_slope_head):  # no correction yet: the per-event model
+                if head is not None:
+                    head.weight.zero_()
+                    head.bias.zero_()
 
     def parameter_groups(self, lr: float) -> list[dict[str, Any]]:
         """Two groups: the IDM parameter heads at ``IDM_LR_MULTIPLIER`` x ``lr``, the rest at ``lr``."""
@@ -60,22 +72,35 @@ class LSTMIDMFollower(CarFollowingModel):
         features = self.trunk(torch.cat([h, z], dim=-1))
         return self.param_head(features) + z * self.slope_head(features)
 
+    def step_raw_params(self, h: Tensor, psi: Tensor | None, event_raw: Tensor) -> Tensor:
+        """A step's unsquashed IDM parameters (B, 6) from the cell's state h (B, hidden), the raw psi the network
+        reads (B,) and the event's raw parameters (B, 6): corrected, or re-estimated from h by the event's heads
+        (``idm_step_correction=False``, checkpoints older than the correction)."""
+        if self.step_head is None:
+            return self.raw_params(h, psi)
+        raw = event_raw + self.step_head(h)
+        if self.step_slope_head is None:
+            return raw
+        return raw + self.standardize_psi(psi).unsqueeze(-1) * self.step_slope_head(h)
+
     def begin(self, history: Tensor, psi: Tensor | None) -> Any:
         """history (B, H, 4) raw, psi (B,) raw -> (h, c (B, hidden), the psi the network reads
-        (:meth:`request_input`), IDMParams of (B,) tensors per event)."""
+        (:meth:`request_input`), the event's raw parameters (B, 6), IDMParams of (B,) tensors in force)."""
         psi = self.request_input(history, psi)
         h, c = encode(self.encoder, self.inputs(history, psi))
-        return h, c, psi, IDMParams.from_raw(self.raw_params(h, psi))
+        event_raw = self.raw_params(h, psi)
+        return h, c, psi, event_raw, IDMParams.from_raw(event_raw)
 
     def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
         """observation (B, 4) raw -> IDM acceleration (B,) [m/s^2] and the next state."""
-        h, c, psi, params = state
-        if self.decoder is not None:  # per step: the cell re-estimates the parameters
+        h, c, psi, event_raw, params = state
+        if self.decoder is not None:  # per step: the cell corrects the event's parameters
             h, c = self.decoder(self.inputs(observation, psi), (h, c))
-            params = IDMParams.from_raw(self.raw_params(h, psi))
+            params = IDMParams.from_raw(self.step_raw_params(h, psi, event_raw))
         gap, v_leader, v_follower = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))
-        return idm_acceleration(gap, v_follower, v_leader, params, self.config.coolness), (h, c, psi, params)
+        acceleration = idm_acceleration(gap, v_follower, v_leader, params, self.config.coolness)
+        return acceleration, (h, c, psi, event_raw, params)
 
     def idm_parameters(self, history: Tensor, psi: Tensor | None) -> IDMParams:
         """The per-event IDM parameters the model picks for ``history`` (B, H, 4) and ``psi`` (B,)."""
-        return self.begin(history, psi)[3]
+        return self.begin(history, psi)[4]
