@@ -454,7 +454,7 @@ def test_benchmark_end_to_end_and_resume(events, tmp_path):
     lines.clear()
     # a setting that only Edit_ training reads changed since: only the Edit_ run is said to differ
     changed = {**options, "train_config": dataclasses.replace(TINY, extra_requests=TINY.extra_requests + 1)}
-    second = run_benchmark(events, out, progress=False, log=lines.append, **changed)
+    second = run_benchmark(events, out, model_options={"hidden": 8}, progress=False, log=lines.append, **changed)
     assert second.trained == 0 and second.skipped == 4
     assert sum("done before, skipped" in line for line in lines) == 4
     differs = [line for line in lines if "trained with" in line]
@@ -462,6 +462,17 @@ def test_benchmark_end_to_end_and_resume(events, tmp_path):
     assert any("Edit_LSTM_IDM" in d for d in differs) and any("Edit_IDM" in d for d in differs)
     assert (out / "runs/seed0/idm/model.pt").stat().st_mtime_ns == stamp
     assert [r["spacing_mse"] for r in second.records] == [r["spacing_mse"] for r in first.records]
+
+    lines.clear()
+    # an architecture that changed since: a per-step LSTM_IDM evaluated before idm_step_correction existed, and
+    # this invocation's other hidden size
+    evaluation = out / "runs/seed0/lstm_idm/evaluation.json"
+    old = strict_json(evaluation.read_text())
+    del old["model_config"]["idm_step_correction"]
+    write_json(evaluation, old)
+    run_benchmark(events, out, model_options={"hidden": 16}, progress=False, log=lines.append, **options)
+    (baseline,) = [line for line in lines if "seed 0 LSTM_IDM:" in line]
+    assert "done before, skipped (trained with hidden=8, idm_step_correction=False)" in baseline
 
     # an evaluation lost after training: only the evaluation is redone
     (out / "runs/seed0/idm/evaluation.json").unlink()

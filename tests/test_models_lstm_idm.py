@@ -78,3 +78,10 @@ def test_a_checkpoint_of_the_re_estimating_form_loads_as_trained_and_runs_the_pl
         assert fastpath.inference_step(loaded, history, psi, leader.shape[1]) is None
         want = reference_rollout(old, history, leader, windows.dt, psi).speed
         torch.testing.assert_close(rollout(loaded, history, leader, windows.dt, psi).speed, want)
+
+
+def test_the_correction_field_has_one_value_where_no_model_reads_it():
+    stored = ModelConfig(name="lstm_idm", idm_per_step=False).to_dict()
+    del stored["idm_step_correction"]  # a per-event checkpoint from before the field
+    assert ModelConfig.from_dict(stored) == ModelConfig(name="lstm_idm", idm_per_step=False)
+    assert ModelConfig(name="lstm", idm_step_correction=False).idm_step_correction is True

@@ -5,9 +5,10 @@ standardized psi as the LAST input feature, and every architecture concatenates 
 the heads, ``[h, z]`` in the LSTM_IDM trunk), so each tensor that reads the input has exactly one more column,
 the last: the LSTM encoder's first-layer and decoder ``weight_ih``, the heads' first Linear, the Transformer's
 input embeddings, the LSTM_IDM trunk. The tensors a baseline lacks (Edit_IDM's ``slope``, the LSTM_IDM
-``slope_head``) multiply the request. Copying the baseline's tensors and columns and zeroing the psi column and
-the psi-only tensors therefore gives a model that ignores the request and drives as the baseline does; training
-then only has to learn the knob (with ``anchor="history"`` the factor-1 request carries the baseline's loss).
+``slope_head`` and per-step ``step_slope_head``) multiply the request. Copying the baseline's tensors and columns
+and zeroing the psi column and the psi-only tensors therefore gives a model that ignores the request and drives as
+the baseline does; training then only has to learn the knob (with ``anchor="history"`` the factor-1 request
+carries the baseline's loss).
 
 :func:`train_knob_only` goes one step further: only those psi weights learn (:func:`psi_weight_masks`), the
 baseline's stay as they were. A relative model (``ModelConfig.request="relative"``) asked for the driver's own

@@ -373,19 +373,27 @@ def _finished(run_dir: Path) -> bool:
     return (run_dir / "model.pt").is_file() and (run_dir / "evaluation.json").is_file()
 
 
-def _check_finished(run_dir: Path, spec: RunSpec, fingerprint: str, base_config: TrainConfig, warm_start: bool) -> str:
-    """The log line of a run finished before (``base_config`` and ``warm_start``: what this invocation would train
-    it with); refuses one evaluated on other data."""
+def _check_finished(
+    run_dir: Path, spec: RunSpec, fingerprint: str, base_config: TrainConfig, warm_start: bool, model: ModelConfig
+) -> str:
+    """The log line of a run finished before (``base_config``, ``warm_start`` and ``model``: what this invocation
+    would train it with); refuses one evaluated on other data."""
     evaluation = _read_json(run_dir / "evaluation.json")
     if evaluation.get("data", {}).get("events_fingerprint") != fingerprint:
         raise EditFollowerError(
             f"{run_dir}: evaluated on other data than these events; use another --out for this data"
         )
     saved = evaluation.get("train_config", {})
-    differs = _differences(saved, base_config.to_dict(), spec.conditioned)
+    differs = [_differences(saved, base_config.to_dict(), spec.conditioned)]
     if spec.conditioned and (saved.get("warm_start") is not None) != warm_start:
-        differs = ", ".join(filter(None, [differs, f"warm_start={saved.get('warm_start') is not None}"]))
-    return "done before, skipped" + (f" (trained with {differs})" if differs else "")
+        differs.append(f"warm_start={saved.get('warm_start') is not None}")
+    try:  # the architecture it was built with, as its checkpoint loads it (older fields filled in)
+        saved_model = ModelConfig.from_dict(evaluation.get("model_config", {})).to_dict()
+    except (TypeError, ValueError):
+        saved_model = {}
+    differs += [f"{k}={saved_model[k]}" for k, v in model.to_dict().items() if saved_model.get(k, v) != v]
+    text = ", ".join(filter(None, differs))
+    return "done before, skipped" + (f" (trained with {text})" if text else "")
 
 
 def _with_recipe(
@@ -632,7 +640,9 @@ def run_benchmark(
             if _finished(run_dir):  # before, or by the process that held the claim
                 if spec in pending:
                     pending.remove(spec)
-                log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, own_config, own_warm_start)}")
+                own = _own_options(spec, {**options, **own_options})
+                model = ModelConfig(spec.name, conditioned=spec.conditioned, metric=spec.metric, **own)
+                log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, own_config, own_warm_start, model)}")
                 skipped += 1
                 continue
             model_config, config = _run_settings(

@@ -99,6 +99,8 @@ class ModelConfig:
             raise ValueError(f"an Edit_ model needs a psi metric, one of {', '.join(METRICS)}; got {self.metric!r}")
         if not self.conditioned and self.metric is not None:
             object.__setattr__(self, "metric", None)
+        if not (self.name == "lstm_idm" and self.idm_per_step):  # read by per-step lstm_idm only: one value
+            object.__setattr__(self, "idm_step_correction", True)
 
     @property
     def display_name(self) -> str:
@@ -120,14 +122,14 @@ class ModelConfig:
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         """Inverse of :meth:`to_dict`. A stored ``Edit_`` config without ``request`` (older than it) loads as
         ``absolute``, what it was trained with; Edit_IDM's earlier name of the field, ``idm_request``, is read as
-        ``request``; a stored ``lstm_idm`` config without ``idm_step_correction`` as False. TypeError or
+        ``request``; a stored per-step ``lstm_idm`` config without ``idm_step_correction`` as False. TypeError or
         ValueError if malformed."""
         data = dict(data)
         if "idm_request" in data:
             data.setdefault("request", data.pop("idm_request"))
         elif data.get("conditioned") and "request" not in data:
             data["request"] = "absolute"
-        if data.get("name") == "lstm_idm":
+        if data.get("name") == "lstm_idm" and data.get("idm_per_step", True):
             data.setdefault("idm_step_correction", False)
         return cls(**data)
 
