@@ -16,8 +16,8 @@ Two kinds, each optional per class:
 - ``rollout(model, history, leader_speed, dt, psi)``: a whole training rollout with gradients
   (:class:`~editfollower.physics.Rollout`), or None to decline.
 
-Registered: ``lstm``'s inference (:mod:`editfollower.fastpath.lstm`); per-step ``lstm_idm``'s training rollout
-and inference (:mod:`editfollower.fastpath.lstm_idm`); the ``transformer``'s training rollout
+Registered: ``lstm``'s inference (:mod:`editfollower.fastpath.lstm`); per-step (correcting) ``lstm_idm``'s
+training rollout and inference (:mod:`editfollower.fastpath.lstm_idm`); the ``transformer``'s training rollout
 (:mod:`editfollower.fastpath.transformer`).
 """
 

@@ -163,7 +163,7 @@ class DecoderStep:
         d_params, self.d_obs_idm = idm_derivatives(torch.stack(self.observations), params, self.coolness)
         d_raw = d_params * ((1.0 - sig) * sig * self.scale.unsqueeze(2))  # through the squash
         self.d_head = d_raw if self.z is None else torch.cat([d_raw, d_raw * self.z])  # [step | step slope] head
-        self.d_event_raw = torch.zeros_like(d_raw[:, 0])  # (6, B): each step's raw parameters are the event's + ...
+        self.d_event_raw = torch.zeros_like(d_raw[:, 0])  # (6, B), summed over the steps that all add to it
         self.observations, self.sigmoids = [], []
         self.lam_h, self.lam_c = torch.zeros_like(self.h), torch.zeros_like(self.c)
         gate = self.w_x[:, 0]
