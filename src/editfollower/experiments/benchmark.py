@@ -420,6 +420,11 @@ def _own_options(spec: RunSpec, options: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in options.items() if spec.name in ARCHITECTURE_OPTIONS.get(k, (spec.name,))}
 
 
+def _model_config(spec: RunSpec, options: dict[str, Any]) -> ModelConfig:
+    """The architecture of ``spec``'s run with the ModelConfig fields ``options`` (those it reads)."""
+    return ModelConfig(spec.name, conditioned=spec.conditioned, metric=spec.metric, **_own_options(spec, options))
+
+
 def _recipe_lines(
     models: Sequence[str],
     metrics: Sequence[str],
@@ -449,8 +454,7 @@ def _run_settings(
     if spec_path.is_file():
         saved = _read_json(spec_path)
         return ModelConfig.from_dict(saved["model_config"]), TrainConfig.from_dict(saved["train_config"])
-    own = _own_options(spec, options)
-    model_config = ModelConfig(spec.name, conditioned=spec.conditioned, metric=spec.metric, **own)
+    model_config = _model_config(spec, options)
     config = dataclasses.replace(base_config, seed=spec.seed, split_seed=spec.seed, budget_minutes=share(spec))
     if warm_start and spec.conditioned:
         baseline = run_dir.parent.parent / RunSpec(spec.name, None, spec.seed).run_id / "model.pt"
@@ -640,8 +644,7 @@ def run_benchmark(
             if _finished(run_dir):  # before, or by the process that held the claim
                 if spec in pending:
                     pending.remove(spec)
-                own = _own_options(spec, {**options, **own_options})
-                model = ModelConfig(spec.name, conditioned=spec.conditioned, metric=spec.metric, **own)
+                model = _model_config(spec, {**options, **own_options})
                 log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, own_config, own_warm_start, model)}")
                 skipped += 1
                 continue
