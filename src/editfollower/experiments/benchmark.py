@@ -638,19 +638,18 @@ def run_benchmark(
         run_dir = out / "runs" / spec.run_id
         prefix = f"[{i:{len(str(len(runs)))}d}/{len(runs)}] seed {spec.seed} {spec.label}"
         own_config, own_warm_start, own_options = _with_recipe(spec, base_config, warm_start, recipes, options)
+        run_options = {**options, **own_options}
         say = lambda line, p=prefix: log(f"{p}: {line}")  # noqa: E731
         token = None if _finished(run_dir) else _wait_for_claim(run_dir, say)
         try:
             if _finished(run_dir):  # before, or by the process that held the claim
                 if spec in pending:
                     pending.remove(spec)
-                model = _model_config(spec, {**options, **own_options})
+                model = _model_config(spec, run_options)
                 log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, own_config, own_warm_start, model)}")
                 skipped += 1
                 continue
-            model_config, config = _run_settings(
-                spec, run_dir, own_config, {**options, **own_options}, share, own_warm_start
-            )
+            model_config, config = _run_settings(spec, run_dir, own_config, run_options, share, own_warm_start)
             if spec in pending:
                 pending.remove(spec)
             if not (run_dir / "train_result.json").is_file():
