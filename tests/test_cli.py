@@ -40,6 +40,24 @@ def test_criteria_options_reach_the_loader(tmp_path):
         (["extract", "fhwa", "bundled", "-o", "out.parquet", "--min-duration", "-1"], "min_duration"),
         (["info", "missing.parquet"], "missing.parquet: no such event store"),
         (["train", "bundled", "--model", "lstm", "--courtesy", "none", "--cah", "--out", "r"], "--cah applies to"),
+        (
+            ["train", "bundled", "--model", "transformer", "--courtesy", "speed", "--knob-branch", "8", "--out", "r"],
+            "--knob-branch applies to --model lstm and lstm_idm only",
+        ),
+        (["train", "bundled", "--model", "lstm", "--courtesy", "none", "--knob-branch", "8", "--out", "r"], "Edit_"),
+        (
+            ["train", "bundled", "--model", "lstm_idm", "--courtesy", "speed", "--knob-branch", "8", "--per-event"]
+            + ["--out", "r"],
+            "per-step (correcting) lstm_idm",
+        ),
+        (
+            ["train", "bundled", "--model", "lstm", "--courtesy", "speed", "--knob-branch", "-3", "--out", "r"],
+            "knob_branch must be a width",
+        ),
+        (
+            ["benchmark", "bundled", "--knob-branch", "8", "--request", "absolute", "--out", "r"],
+            "request='relative'",
+        ),
     ],
 )
 def test_errors_are_one_line_with_status_2(argv, message, tmp_path, monkeypatch, capsys):

@@ -48,6 +48,11 @@ CONFIGS = {
     "Edit_Transformer-relative": ModelConfig(
         "transformer", conditioned=True, metric="headway", hidden=8, heads=2, decoder_layers=2, request="relative"
     ),
+    # a knob branch: its cell state travels as knob_h, knob_c
+    "Edit_LSTM-knob-branch": ModelConfig("lstm", conditioned=True, metric="acceleration", hidden=8, knob_branch=4),
+    "Edit_LSTM_IDM-knob-branch": ModelConfig(
+        "lstm_idm", conditioned=True, metric="acceleration", hidden=8, knob_branch=4
+    ),
 }
 
 
@@ -126,6 +131,7 @@ def test_onnx_closed_loop_gives_torch_accelerations_at_every_step(name, windows,
         np.testing.assert_allclose(got, want, rtol=0, atol=atol)
     carried = step_uses_psi and config.request == "relative"
     assert ("psi_input" in exported.state) == carried
+    assert ("knob_h" in exported.state and "knob_c" in exported.state) == bool(config.knob_branch)
     assert ("psi" in exported.step_inputs) == (step_uses_psi and not carried)
 
 

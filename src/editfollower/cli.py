@@ -128,6 +128,14 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
         f"[per architecture: {', '.join(f'{k} {v}' for k, v in DEFAULT_REQUEST.items())}]",
     )
     g.add_argument(
+        "--knob-branch",
+        type=int,
+        metavar="WIDTH",
+        help="per-step Edit_ lstm_idm: psi moves the baseline network's IDM parameters through a knob branch of "
+        "this width (the request relative; with --warm-start and --knob-only the model is its baseline at factor "
+        "1), 0 = psi is a network input [0]",
+    )
+    g.add_argument(
         "--cah",
         action="store_true",
         help="idm, lstm_idm: drive the ACC model (IDM with the constant-acceleration heuristic), not the plain IDM",

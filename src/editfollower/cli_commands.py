@@ -378,7 +378,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     courtesy = args.courtesy.lower()
     _model_names([args.model], [] if courtesy == "none" else [courtesy])
-    for flag, given, option in (("--per-event", args.per_event, "idm_per_step"), ("--cah", args.cah, "cah")):
+    flags = (
+        ("--per-event", args.per_event, "idm_per_step"),
+        ("--cah", args.cah, "cah"),
+        ("--knob-branch", args.knob_branch, "knob_branch"),
+    )
+    for flag, given, option in flags:
         if given and args.model not in ARCHITECTURE_OPTIONS[option]:
             raise EditFollowerError(f"{flag} applies to --model {' and '.join(ARCHITECTURE_OPTIONS[option])} only")
     _set_threads(args.threads)
@@ -388,7 +393,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.request is not None:
         options["request"] = args.request
     conditioned = courtesy != "none"
-    model_config = ModelConfig(args.model, conditioned=conditioned, metric=courtesy if conditioned else None, **options)
+    if args.knob_branch:
+        if not conditioned:
+            raise EditFollowerError("--knob-branch is the knob of an Edit_ model: give --courtesy a psi metric")
+        options["knob_branch"] = args.knob_branch
+    try:
+        model_config = ModelConfig(
+            args.model, conditioned=conditioned, metric=courtesy if conditioned else None, **options
+        )
+    except ValueError as error:
+        raise EditFollowerError(f"--model {args.model}: {error}") from None
     config = train_config_from_args(args)
     events = _read_store(args.events)
     result = train(model_config, events, args.out, config, resume=args.resume, progress=not args.quiet)
@@ -428,6 +442,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     """The paper's benchmark: train and evaluate every model over K split seeds, write the tables."""
     from editfollower.discourtesy import METRICS
     from editfollower.experiments.benchmark import MODEL_NAMES, rebuild_tables, run_benchmark
+    from editfollower.models import ARCHITECTURE_OPTIONS, ModelConfig
 
     if args.tables_only:
         files = rebuild_tables(args.out)
@@ -450,6 +465,13 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         options["idm_per_step"] = False
     if args.cah:
         options["cah"] = True
+    if args.knob_branch:
+        options["knob_branch"] = args.knob_branch
+        try:  # the options an Edit_LSTM_IDM run would take, checked before any run starts
+            lstm_idm = {k: v for k, v in options.items() if "lstm_idm" in ARCHITECTURE_OPTIONS.get(k, ("lstm_idm",))}
+            ModelConfig("lstm_idm", conditioned=True, metric="headway", **lstm_idm)
+        except ValueError as error:
+            raise EditFollowerError(f"--knob-branch: {error}") from None
     config = train_config_from_args(args, budget_minutes=None)
     if config.knob_only and not args.warm_start_runs:
         raise EditFollowerError("--knob-only trains the psi weights of a warm start: give --warm-start too")

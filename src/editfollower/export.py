@@ -16,10 +16,13 @@ Two files, not one: an ONNX file holds one graph, and an embedded caller runs ``
 torch in onnxruntime. The state, per model:
 
 ============================  ================================================================================
-``lstm``                      ``h``, ``c`` (B, hidden): the decoder cell's state.
+``lstm``                      ``h``, ``c`` (B, hidden): the decoder cell's state; with a knob branch then
+                              ``knob_h``, ``knob_c`` (B, knob_branch), the branch's cell state, and
+                              ``knob_event`` (B, 1), the event's offset of the raw command.
 ``lstm_idm`` per step         ``h``, ``c`` (B, hidden): the decoder cell's state; ``idm_raw`` (B, 6): the
                               event's unsquashed IDM parameters, which each step corrects (not for a checkpoint
-                              older than the correction, which re-estimates them from ``h``).
+                              older than the correction, which re-estimates them from ``h``); with a knob
+                              branch then ``knob_h``, ``knob_c`` (B, knob_branch): the branch's cell state.
 ``lstm_idm`` per event        ``idm_params`` (B, 6): ``[v0 m/s, T s, a m/s^2, b m/s^2, delta, s0 m]``, chosen
                               once by ``begin`` (psi acts there only: the step has no psi input).
 ``idm``                       ``idm_params`` (B, 6): the six fitted global parameters (``history`` only sets B).
@@ -182,22 +185,33 @@ class _Graph(nn.Module):
 
 class _LSTMBegin(_Graph):
     def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        m, psi_ = self.model, self.read_psi(history, psi)
+        m = self.model
+        if m.knob is not None:  # h, c, the branch's cell state and the event's offset
+            h, c, psi_, (knob_h, knob_c), knob_event = m.begin(history, self.psi(psi))  # LSTMFollower.begin
+            return self.carry((h, c, knob_h, knob_c, knob_event), psi_)
+        psi_ = self.read_psi(history, psi)
         return self.carry(encode(m.encoder, m.inputs(history, psi_)), psi_)
 
 
 class _LSTMStep(_Graph):
-    def forward(self, observation: Tensor, h: Tensor, c: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        command, (h, c, _) = self.model.step((h, c, self.psi(psi)), observation)  # LSTMFollower.step: plain ops
-        return self.carry((_bounded(command), h, c), self.psi(psi))
+    def forward(self, observation: Tensor, h: Tensor, c: Tensor, *rest: Tensor) -> tuple[Tensor, ...]:
+        if self.model.knob is not None:
+            knob_h, knob_c, knob_event, *psi = rest
+            state = (h, c, self.psi(psi), (knob_h, knob_c), knob_event)
+            command, (h, c, _, (knob_h, knob_c), _) = self.model.step(state, observation)  # LSTMFollower.step
+            return self.carry((_bounded(command), h, c, knob_h, knob_c, knob_event), self.psi(psi))
+        command, (h, c, _) = self.model.step((h, c, self.psi(rest)), observation)  # LSTMFollower.step: plain ops
+        return self.carry((_bounded(command), h, c), self.psi(rest))
 
 
 class _LSTMIDMBegin(_Graph):
     def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
         m = self.model
-        h, c, psi_, event_raw, params = m.begin(history, self.psi(psi))  # LSTMIDMFollower.begin
+        h, c, psi_, event_raw, params, *knob = m.begin(history, self.psi(psi))  # LSTMIDMFollower.begin
         if m.decoder is None:
             return (torch.stack([params.v0, params.T, params.a, params.b, params.delta, params.s0], dim=-1),)
+        if m.knob is not None:  # the branch's cell state
+            return self.carry((h, c, event_raw, *knob[0]), psi_)
         return self.carry((h, c, event_raw) if m.step_head is not None else (h, c), psi_)
 
 
@@ -208,6 +222,11 @@ class _LSTMIDMStep(_Graph):
             (params,) = state
             command, _ = m.step((None, None, None, None, _idm_params(params)), observation)  # LSTMIDMFollower.step
             return _bounded(command), params
+        if m.knob is not None:  # h, c, idm_raw, knob_h, knob_c, psi_input
+            h, c, event_raw, knob_h, knob_c, *psi = state
+            step_state = (h, c, self.psi(psi), event_raw, None, (knob_h, knob_c))
+            command, (h, c, _, _, _, (knob_h, knob_c)) = m.step(step_state, observation)  # LSTMIDMFollower.step
+            return self.carry((_bounded(command), h, c, event_raw, knob_h, knob_c), self.psi(psi))
         if m.step_head is None:  # re-estimated per step (checkpoints older than the correction)
             (h, c, *psi), event_raw = state, None
         else:
@@ -333,11 +352,14 @@ def _graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Graph, _Graph, l
 def _architecture_graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Graph, _Graph, list[str]]:
     """(begin graph, step graph, state names without ``psi_input``) of ``model``."""
     if isinstance(model, LSTMFollower):
-        return _LSTMBegin(model), _LSTMStep(model), ["h", "c"]
+        knob = ["knob_h", "knob_c", "knob_event"] if model.knob is not None else []  # the knob branch's state
+        return _LSTMBegin(model), _LSTMStep(model), ["h", "c", *knob]
     if isinstance(model, LSTMIDMFollower):
         state = ["idm_params"] if model.decoder is None else ["h", "c"]
         if model.step_head is not None:  # the event's raw parameters, which every step corrects
             state.append("idm_raw")
+        if model.knob is not None:  # the knob branch's cell
+            state += ["knob_h", "knob_c"]
         return _LSTMIDMBegin(model), _LSTMIDMStep(model), state
     if isinstance(model, IDMFollower):
         return _IDMBegin(model), _IDMStep(model), ["idm_params"]

@@ -8,7 +8,9 @@ input embeddings, the LSTM_IDM trunk. The tensors a baseline lacks (Edit_IDM's `
 ``slope_head`` and per-step ``step_slope_head``) multiply the request. Copying the baseline's tensors and columns
 and zeroing the psi column and the psi-only tensors therefore gives a model that ignores the request and drives as
 the baseline does; training then only has to learn the knob (with ``anchor="history"`` the factor-1 request
-carries the baseline's loss).
+carries the baseline's loss). A knob branch (:mod:`editfollower.models.knob_branch`) is the exception: its
+tensors keep their initialization, whose zero output heads already change nothing, because a zeroed cell would
+never learn.
 
 :func:`train_knob_only` goes one step further: only those psi weights learn (:func:`psi_weight_masks`), the
 baseline's stay as they were. A relative model (``ModelConfig.request="relative"``) asked for the driver's own
@@ -27,6 +29,7 @@ from torch import Tensor
 from editfollower.checkpoint import load_checkpoint
 from editfollower.errors import EditFollowerError
 from editfollower.models import CarFollowingModel, build_model
+from editfollower.models.knob_branch import KNOB_BRANCH
 
 #: ModelConfig fields that decide the shapes of a model's tensors: a baseline must share them.
 SHAPE_FIELDS = ("name", "hidden", "layers", "decoder_layers", "heads", "idm_per_step", "idm_step_correction")
@@ -41,7 +44,8 @@ def warm_start(model: CarFollowingModel, baseline: CarFollowingModel) -> None:
 
     Every baseline tensor is copied where the shapes match; where the Edit_ tensor has one more input column (the
     psi input, the last column), the baseline's columns are copied and the psi column set to zero; the Edit_
-    tensors the baseline lacks (the psi-only ones) are set to zero. ``model.psi_mean`` and ``psi_std`` stay.
+    tensors the baseline lacks (the psi-only ones) are set to zero, but a knob branch's keep their initialization
+    (its heads start at zero). ``model.psi_mean`` and ``psi_std`` stay.
     The baseline is a model rather than a state dict so that its config can be checked first.
 
     Raises:
@@ -76,6 +80,8 @@ def warm_start(model: CarFollowingModel, baseline: CarFollowingModel) -> None:
         for name, tensor in target.items():
             if name in PSI_BUFFERS:
                 continue
+            if name.startswith(f"{KNOB_BRANCH}."):
+                continue  # a knob branch's own start: zero heads, so the request changes nothing yet
             if name not in source:
                 tensor.zero_()  # a psi-only tensor: zero means the request changes nothing
                 continue

@@ -109,8 +109,10 @@ class LSTMInference:
         return t.mul_(ACCEL_LIMIT).squeeze(0)
 
 
-def lstm_inference(model: LSTMFollower, history: Tensor, psi: Tensor | None, horizon: int) -> LSTMInference:
-    """The registered inference fast path of ``lstm`` (any horizon)."""
+def lstm_inference(model: LSTMFollower, history: Tensor, psi: Tensor | None, horizon: int) -> LSTMInference | None:
+    """The registered inference fast path of ``lstm`` (any horizon); None (the plain step) with a knob branch."""
+    if model.knob is not None:
+        return None
     with torch.no_grad():
         return LSTMInference(model, history, psi)
 

@@ -264,9 +264,9 @@ def lstm_idm_rollout(
 ) -> Rollout | None:
     """The registered training fast path of per-step, correcting ``lstm_idm`` (arguments as
     :func:`~editfollower.physics.rollout`); None (the plain loop) per event, for a model that re-estimates its
-    parameters per step, or where a gradient with respect to the data is asked for."""
+    parameters per step, with a knob branch, or where a gradient with respect to the data is asked for."""
     data_grad = history.requires_grad or leader_speed.requires_grad or (psi is not None and psi.requires_grad)
-    if model.step_head is None or data_grad:
+    if model.step_head is None or model.knob is not None or data_grad:
         return None
     h, c, psi, event_raw, _ = model.begin(history, psi)  # the model's own encoder and event heads, under autograd
     z = None
@@ -313,8 +313,8 @@ def lstm_idm_inference(
     model: LSTMIDMFollower, history: Tensor, psi: Tensor | None, horizon: int
 ) -> LSTMIDMInference | None:
     """The registered inference fast path of per-step, correcting ``lstm_idm``; None (the plain step) per event
-    or for a model that re-estimates its parameters per step."""
-    if model.step_head is None:
+    or for a model that re-estimates its parameters per step or has a knob branch."""
+    if model.step_head is None or model.knob is not None:
         return None
     with torch.no_grad():
         return LSTMIDMInference(model, history, psi)

@@ -25,6 +25,7 @@ ARCHITECTURE_OPTIONS: dict[str, tuple[str, ...]] = {
     "idm_per_step": ("lstm_idm",),
     "idm_step_correction": ("lstm_idm",),
     "cah": ("idm", "lstm_idm"),
+    "knob_branch": ("lstm", "lstm_idm"),
 }
 #: How an Edit_ model reads a request (:attr:`ModelConfig.request`).
 REQUESTS: tuple[str, ...] = ("relative", "absolute")
@@ -70,8 +71,14 @@ class ModelConfig:
         request: how an ``Edit_`` model reads its request: ``relative`` to the style its history shows (the
             network, or Edit_IDM's parameter map, sees ``z(psi) - z(psi_observed)``, see
             :meth:`CarFollowingModel.request_z`: asked for the driver's own style, it sees 0 whatever that style
-            is) or ``absolute`` (it sees ``z(psi)``). None: the architecture's :data:`DEFAULT_REQUEST`. A stored
-            ``Edit_`` config without the field (older than it) loads as ``absolute``.
+            is) or ``absolute`` (it sees ``z(psi)``). None: the architecture's :data:`DEFAULT_REQUEST`, or
+            ``relative`` with a knob branch. A stored ``Edit_`` config without the field (older than it) loads as
+            ``absolute``.
+        knob_branch: ``Edit_`` ``lstm`` and per-step (correcting) ``lstm_idm`` only: the width of a knob branch
+            (:mod:`editfollower.models.knob_branch`), a network of its own that moves the baseline network's
+            command (``lstm``) or IDM parameters (``lstm_idm``) by the relative request, while the baseline
+            network reads no psi; 0 (the default): psi is an input of the network itself. With a branch the
+            request must be relative, and at factor 1 the model is its baseline network.
     """
 
     name: str
@@ -87,10 +94,17 @@ class ModelConfig:
     psi_scale: str = "log"
     cah: bool = False
     request: str | None = None
+    knob_branch: int = 0
 
     def __post_init__(self) -> None:
         if self.psi_scale not in ("log", "linear"):
             raise ValueError(f"psi_scale must be 'log' or 'linear', got {self.psi_scale!r}")
+        if not self.conditioned:  # a baseline has no knob: one canonical value
+            object.__setattr__(self, "knob_branch", 0)
+        if isinstance(self.knob_branch, bool) or not isinstance(self.knob_branch, int) or self.knob_branch < 0:
+            raise ValueError(f"knob_branch must be a width >= 0, got {self.knob_branch!r}")
+        if self.request is None and self.knob_branch:
+            object.__setattr__(self, "request", "relative")
         if self.request is None or not self.conditioned:  # a baseline reads no request: one canonical value
             object.__setattr__(self, "request", DEFAULT_REQUEST.get(self.name, "absolute"))
         if self.request not in REQUESTS:
@@ -101,6 +115,12 @@ class ModelConfig:
             object.__setattr__(self, "metric", None)
         if not (self.name == "lstm_idm" and self.idm_per_step):  # read by per-step lstm_idm only: one value
             object.__setattr__(self, "idm_step_correction", True)
+        if self.knob_branch:
+            correcting = self.name == "lstm_idm" and self.idm_per_step and self.idm_step_correction
+            if not (correcting or self.name == "lstm"):
+                raise ValueError("a knob branch is built for lstm and the per-step (correcting) lstm_idm only")
+            if self.request != "relative":
+                raise ValueError("a knob branch reads the request relative to the observed style: request='relative'")
 
     @property
     def display_name(self) -> str:
@@ -168,9 +188,18 @@ class CarFollowingModel(nn.Module):
         """Features per step: ``[gap, v_leader, v_follower, dv]`` plus psi for an ``Edit_`` model."""
         return N_STATE_FEATURES + int(self.config.conditioned)
 
+    def standardize_state(self, state: Tensor) -> Tensor:
+        """Standardized ``[gap, v_leader, v_follower, dv]`` (..., 4) from the raw ``state`` (..., 4)."""
+        return (state - self.state_mean) / self.state_std
+
+    def network_inputs(self, state: Tensor, psi: Tensor | None) -> Tensor:
+        """What the model's own network reads (..., n): :meth:`inputs`, or without psi beside a knob branch
+        (``ModelConfig.knob_branch``), which reads :meth:`inputs` itself."""
+        return self.standardize_state(state) if self.config.knob_branch else self.inputs(state, psi)
+
     def inputs(self, state: Tensor, psi: Tensor | None) -> Tensor:
         """Standardized model input (..., n_inputs) from raw ``state`` (..., 4) and raw ``psi`` (B,)."""
-        x = (state - self.state_mean) / self.state_std
+        x = self.standardize_state(state)
         if not self.config.conditioned:
             return x
         if psi is None:

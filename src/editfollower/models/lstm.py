@@ -12,6 +12,8 @@ import torch
 from torch import Tensor, nn
 
 from editfollower.models.base import CarFollowingModel, ModelConfig, bounded_acceleration
+from editfollower.models.knob_branch import KnobBranch
+from editfollower.types import N_STATE_FEATURES
 from editfollower.windows import Normalization
 
 
@@ -42,22 +44,32 @@ class LSTMFollower(CarFollowingModel):
     def __init__(self, config: ModelConfig, normalization: Normalization) -> None:
         super().__init__(config, normalization)
         hidden = config.hidden
-        self.encoder = history_lstm(config, self.n_inputs)  # (B, H, n) -> (B, hidden) x 2
-        self.decoder = nn.LSTMCell(self.n_inputs, hidden)  # (B, n), state (B, hidden) x 2
+        n = N_STATE_FEATURES + int(config.conditioned and not config.knob_branch)  # a knob branch takes psi
+        self.encoder = history_lstm(config, n)  # (B, H, n) -> (B, hidden) x 2
+        self.decoder = nn.LSTMCell(n, hidden)  # (B, n), state (B, hidden) x 2
         # [h, x] (B, hidden + n) -> raw command (B, 1)
-        self.head = nn.Sequential(nn.Linear(hidden + self.n_inputs, hidden), nn.Tanh(), nn.Linear(hidden, 1))
+        self.head = nn.Sequential(nn.Linear(hidden + n, hidden), nn.Tanh(), nn.Linear(hidden, 1))
+        # the knob branch: it reads the decoder cell's state and offsets the raw command
+        self.knob = KnobBranch(self.n_inputs, config.knob_branch, 1, hidden) if config.knob_branch else None
 
     def begin(self, history: Tensor, psi: Tensor | None) -> Any:
         """history (B, H, 4) raw, psi (B,) raw -> (h (B, hidden), c (B, hidden), the psi the network reads
-        (:meth:`request_input`))."""
+        (:meth:`request_input`)), and with a knob branch its cell's state ((B, knob_branch) x 2) and the
+        event's offset of the raw command (B, 1)."""
         psi = self.request_input(history, psi)
-        h, c = encode(self.encoder, self.inputs(history, psi))
-        return h, c, psi
+        h, c = encode(self.encoder, self.network_inputs(history, psi))
+        if self.knob is None:
+            return h, c, psi
+        return h, c, psi, *self.knob.begin(self.inputs(history, psi), self.standardize_psi(psi))
 
     def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
         """observation (B, 4) raw -> acceleration (B,) [m/s^2] and the next state."""
-        h, c, psi = state
-        x = self.inputs(observation, psi)  # (B, n_inputs)
+        h, c, psi, *knob = state
+        x = self.network_inputs(observation, psi)  # (B, n)
         h, c = self.decoder(x, (h, c))
-        command = bounded_acceleration(self.head(torch.cat([h, x], dim=-1)).squeeze(-1))
-        return command, (h, c, psi)
+        raw = self.head(torch.cat([h, x], dim=-1))  # (B, 1)
+        if self.knob is not None:  # the branch reads the cell's new state and offsets the command
+            branch, event_offset = knob
+            offset, branch = self.knob.step(branch, self.inputs(observation, psi), h, self.standardize_psi(psi))
+            raw, knob = raw + event_offset + offset, [branch, event_offset]
+        return bounded_acceleration(raw.squeeze(-1)), (h, c, psi, *knob)

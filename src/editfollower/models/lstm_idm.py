@@ -9,6 +9,11 @@ parameters from scratch at every step overfits the few training events: docs/res
 keeps the event's parameter set for the whole horizon (an interpretable driver, but a weak knob for the paper's
 metrics: see ModelConfig). Either way :func:`~editfollower.physics.idm_acceleration` itself, with its guards,
 produces every acceleration, so its interaction term always brakes for a closing gap.
+
+An ``Edit_`` model reads psi in one of two ways. By default the request is an input of the network itself (a psi
+column in the LSTMs and the trunk) and moves the raw parameters linearly with an event- and step-dependent slope.
+With a knob branch (``knob_branch`` > 0, :mod:`editfollower.models.knob_branch`) the network is the baseline's,
+reading no psi, and the branch adds the request's offsets to the event's and every step's raw parameters.
 """
 
 from __future__ import annotations
@@ -20,9 +25,10 @@ from torch import Tensor, nn
 
 from editfollower.models.base import CarFollowingModel, ModelConfig
 from editfollower.models.idm import IDM_LR_MULTIPLIER
+from editfollower.models.knob_branch import KnobBranch
 from editfollower.models.lstm import encode, history_lstm
 from editfollower.physics import IDM_BOUNDS, IDM_DEFAULTS, IDMParams, idm_acceleration
-from editfollower.types import Feature
+from editfollower.types import N_STATE_FEATURES, Feature
 from editfollower.windows import Normalization
 
 N_IDM = len(IDM_BOUNDS)  # raw parameters, ordered as IDM_BOUNDS: v0, T, a, b, delta, s0
@@ -34,19 +40,23 @@ class LSTMIDMFollower(CarFollowingModel):
     def __init__(self, config: ModelConfig, normalization: Normalization) -> None:
         super().__init__(config, normalization)
         hidden = config.hidden
-        extra = int(config.conditioned)  # the trunk sees psi directly as well as through the encoder
-        self.encoder = history_lstm(config, self.n_inputs)  # (B, H, n) -> (B, hidden) x 2
-        self.decoder = nn.LSTMCell(self.n_inputs, hidden) if config.idm_per_step else None
-        self.trunk = nn.Sequential(nn.Linear(hidden + extra, hidden), nn.Tanh())  # [h, z] -> features (B, hidden)
+        reads_psi = config.conditioned and not config.knob_branch  # else a knob branch takes psi (built last)
+        n_network = N_STATE_FEATURES + int(reads_psi)
+        self.encoder = history_lstm(config, n_network)  # (B, H, n) -> (B, hidden) x 2
+        self.decoder = nn.LSTMCell(n_network, hidden) if config.idm_per_step else None
+        # [h, z] -> features (B, hidden): the trunk sees psi directly as well as through the encoder
+        self.trunk = nn.Sequential(nn.Linear(hidden + int(reads_psi), hidden), nn.Tanh())
         self.param_head = nn.Linear(hidden, N_IDM)  # features -> raw IDM parameters (B, 6)
         # Edit_: raw parameters move linearly with the standardized request, with an event-dependent slope,
         # so the knob acts on the driver the history shows rather than having to be rediscovered per event
-        self.slope_head = nn.Linear(hidden, N_IDM) if config.conditioned else None
+        self.slope_head = nn.Linear(hidden, N_IDM) if reads_psi else None
         # per step: the cell's state -> a correction (B, 6) of the event's raw parameters, and for Edit_ its slope
         # in the request, so that the knob can act on each step's parameters too
         correcting = config.idm_per_step and config.idm_step_correction
         self.step_head = nn.Linear(hidden, N_IDM) if correcting else None
-        self.step_slope_head = nn.Linear(hidden, N_IDM) if correcting and config.conditioned else None
+        self.step_slope_head = nn.Linear(hidden, N_IDM) if correcting and reads_psi else None
+        # the knob branch: it reads the decoder cell's state, and the network beside it is the baseline's
+        self.knob = KnobBranch(self.n_inputs, config.knob_branch, N_IDM, hidden) if config.knob_branch else None
         with torch.no_grad():  # start at the typical IDM: the network learns deviations from it
             self.param_head.weight.mul_(0.1)
             self.param_head.bias.copy_(IDMParams.raw_from_values(IDM_DEFAULTS))
@@ -65,8 +75,9 @@ class LSTMIDMFollower(CarFollowingModel):
         return [{"params": rest, "lr": lr}, {"params": head, "lr": lr * IDM_LR_MULTIPLIER}]
 
     def raw_params(self, h: Tensor, psi: Tensor | None) -> Tensor:
-        """Unsquashed IDM parameters (B, 6), ordered as IDM_BOUNDS, from the state h (B, hidden) and raw psi (B,)."""
-        if not self.config.conditioned:
+        """Unsquashed IDM parameters (B, 6), ordered as IDM_BOUNDS, from the state h (B, hidden) and raw psi (B,)
+        (the event's parameters before a knob branch's offsets)."""
+        if self.slope_head is None:
             return self.param_head(self.trunk(h))
         z = self.standardize_psi(psi).unsqueeze(-1)  # (B, 1)
         features = self.trunk(torch.cat([h, z], dim=-1))
@@ -85,21 +96,33 @@ class LSTMIDMFollower(CarFollowingModel):
 
     def begin(self, history: Tensor, psi: Tensor | None) -> Any:
         """history (B, H, 4) raw, psi (B,) raw -> (h, c (B, hidden), the psi the network reads
-        (:meth:`request_input`), the event's raw parameters (B, 6), IDMParams of (B,) tensors in force)."""
+        (:meth:`request_input`), the event's raw parameters (B, 6), IDMParams of (B,) tensors in force), and with
+        a knob branch its cell's state ((B, knob_branch) x 2) last; the event's parameters then include the
+        branch's offsets."""
         psi = self.request_input(history, psi)
-        h, c = encode(self.encoder, self.inputs(history, psi))
+        h, c = encode(self.encoder, self.network_inputs(history, psi))
         event_raw = self.raw_params(h, psi)
-        return h, c, psi, event_raw, IDMParams.from_raw(event_raw)
+        if self.knob is None:
+            return h, c, psi, event_raw, IDMParams.from_raw(event_raw)
+        knob_state, offsets = self.knob.begin(self.inputs(history, psi), self.standardize_psi(psi))
+        event_raw = event_raw + offsets
+        return h, c, psi, event_raw, IDMParams.from_raw(event_raw), knob_state
 
     def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
         """observation (B, 4) raw -> IDM acceleration (B,) [m/s^2] and the next state."""
-        h, c, psi, event_raw, params = state
+        h, c, psi, event_raw, params, *knob_state = state
         if self.decoder is not None:  # per step: the cell corrects the event's parameters
-            h, c = self.decoder(self.inputs(observation, psi), (h, c))
-            params = IDMParams.from_raw(self.step_raw_params(h, psi, event_raw))
+            h, c = self.decoder(self.network_inputs(observation, psi), (h, c))
+            raw = self.step_raw_params(h, psi, event_raw)
+            if self.knob is not None:  # the branch reads the cell's new state and offsets the step's parameters
+                offsets, branch = self.knob.step(
+                    knob_state[0], self.inputs(observation, psi), h, self.standardize_psi(psi)
+                )
+                raw, knob_state = raw + offsets, [branch]
+            params = IDMParams.from_raw(raw)
         gap, v_leader, v_follower = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))
         acceleration = idm_acceleration(gap, v_follower, v_leader, params, self.config.coolness)
-        return acceleration, (h, c, psi, event_raw, params)
+        return acceleration, (h, c, psi, event_raw, params, *knob_state)
 
     def idm_parameters(self, history: Tensor, psi: Tensor | None) -> IDMParams:
         """The per-event IDM parameters the model picks for ``history`` (B, H, 4) and ``psi`` (B,)."""
