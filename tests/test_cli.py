@@ -46,8 +46,19 @@ def test_criteria_options_reach_the_loader(tmp_path):
         ),
         (["train", "bundled", "--model", "lstm", "--courtesy", "none", "--knob-branch", "8", "--out", "r"], "Edit_"),
         (
-            ["train", "bundled", "--model", "lstm_idm", "--courtesy", "speed", "--knob-branch", "8", "--per-event"]
-            + ["--out", "r"],
+            [
+                "train",
+                "bundled",
+                "--model",
+                "lstm_idm",
+                "--courtesy",
+                "speed",
+                "--knob-branch",
+                "8",
+                "--per-event",
+                "--out",
+                "r",
+            ],
             "per-step (correcting) lstm_idm",
         ),
         (

@@ -628,3 +628,16 @@ def test_recipes_train_the_headway_edit_lstm_warm_and_knob_only(events, tmp_path
     spec = strict_json((tmp_path / "paper/runs/seed0/edit_lstm_headway/run.json").read_text())
     assert spec["train_config"]["warm_start"] is None and not spec["train_config"]["knob_only"]
     assert spec["model_config"]["request"] == "absolute"
+
+
+def test_the_acceleration_edit_lstm_trains_a_knob_branch_and_drives_as_its_baseline_at_factor_1(events, tmp_path):
+    out = tmp_path / "bench"
+    options = dict(seeds=1, models=["lstm"], metrics=["acceleration"], model_options={"hidden": 8}, progress=False)
+    run_benchmark(events, out, train_config=TINY, log=lambda line: None, **options)
+    spec = strict_json((out / "runs/seed0/edit_lstm_acceleration/run.json").read_text())
+    assert spec["model_config"]["knob_branch"] == 32 and spec["model_config"]["request"] == "relative"
+    assert spec["train_config"]["knob_only"] and spec["train_config"]["warm_start"]
+    edit = strict_json((out / "runs/seed0/edit_lstm_acceleration/evaluation.json").read_text())
+    base = strict_json((out / "runs/seed0/lstm/evaluation.json").read_text())
+    assert edit["psi_anchor"]["spacing_mse"] == pytest.approx(base["recorded"]["spacing_mse"], rel=1e-5)
+    assert edit["controllability"]["behaved_ratio"] != pytest.approx(1.0)  # the branch learned something

@@ -11,15 +11,16 @@ headway ``Edit_LSTM``, ``Edit_Transformer`` and per-step ``Edit_LSTM_IDM`` pay f
 the Transformer with jerk); warm-started with only their psi weights learning, relative to the observed style,
 they drive as their baselines at factor 1. Their knob-safety weights differ because the one that keeps the
 LSTM's extra requests from colliding (20) stops the Transformer's knob, and the Transformer's (0.1667) does not
-keep the LSTM safe ("Collisions at 1.5x with knob-only training"). The acceleration and jerk ``Edit_LSTM`` and
-three ``Edit_IDM`` models cost at factor 1 when cold (the two LSTM knobs stay short when knob-only); warm-started
-with every weight learning, only ``Edit_IDM`` (jerk) still costs, 1.19x ("Warm, every weight learning"), so it
-trains knob-only: at factor 1 it is the fitted IDM, and its knob fails either way. The
+keep the LSTM safe ("Collisions at 1.5x with knob-only training"). Three ``Edit_IDM`` models cost at factor 1
+when cold; warm-started with every weight learning, only ``Edit_IDM`` (jerk) still costs, 1.19x ("Warm, every
+weight learning"), so it trains knob-only: at factor 1 it is the fitted IDM, and its knob fails either way. The
 per-step ``Edit_LSTM_IDM`` (speed) missed its knob cold; knob-only it needs a learning rate of 1e-2 (at 1e-3 the
 knob stayed short), and so does the jerk ``Edit_Transformer``, with the headway one's knob-safety weight
 ("Knob-only at a higher learning rate"). The acceleration and jerk ``Edit_LSTM_IDM`` train cold ("The per-step
-LSTM_IDM corrects the event's parameters"). The paper's recipe (``anchor="recorded"``) takes no recipe: its
-tables are the paper's. Nor does the main job (``pipeline``), whose own settings (the per-event ACC-model
+LSTM_IDM corrects the event's parameters"). The acceleration and jerk ``Edit_LSTM`` cost at factor 1 cold and
+warm, and knob-only through their psi columns their knobs stayed short; they train knob-only with a knob branch
+beside their baseline's network ("The knob branch"). The paper's recipe (``anchor="recorded"``) takes no recipe:
+its tables are the paper's. Nor does the main job (``pipeline``), whose own settings (the per-event ACC-model
 LSTM_IDM) meet the aims without one.
 """
 
@@ -90,6 +91,13 @@ def knob_only(measured_on: Mapping[str, Any] | None = None, **train: Any) -> Rec
     return replace(recipe, train={"knob_only": True, **recipe.train})
 
 
+def knob_branch(width: int, measured_on: Mapping[str, Any] | None = None, **train: Any) -> Recipe:
+    """:func:`knob_only` with a knob branch of ``width`` (:mod:`editfollower.models.knob_branch`) as the psi
+    weights: the baseline's network stays as trained and reads no psi, the branch alone learns."""
+    recipe = knob_only(measured_on, **train)
+    return replace(recipe, model={**recipe.model, "knob_branch": width})
+
+
 #: (architecture, psi metric) -> its recipe; psi metric None: the architecture's baseline. Every other Edit_ run
 #: trains with the shared settings, every other baseline without a jerk term.
 RECIPES: dict[tuple[str, str | None], Recipe] = {
@@ -106,11 +114,16 @@ RECIPES: dict[tuple[str, str | None], Recipe] = {
     # cold, its knob missed (sweep Spearman 0.87); knob-only at the shared lr 1e-3 it stayed short (Spearman 0.86
     # and 0.82 on two seeds), at 1e-2 it meets the knob aims (re-estimating form; correcting: Spearman 0.93);
     # the acceleration and jerk Edit_LSTM_IDM train cold: knob-only their knobs stayed short (0.15-0.85), warm
-    # with every weight learning they cost more than cold
+    # with every weight learning they cost more than cold, and with a knob branch the acceleration knob stayed
+    # short too (Spearman 0.84-0.86)
     ("lstm_idm", "speed"): knob_only(PER_STEP_LSTM_IDM, lr=0.01),
-    # cold, these cost 1.13x and 1.76x at factor 1 and collided (3.3 % and 6.4 %); knob-only left their knobs short
-    ("lstm", "acceleration"): warm(),
-    ("lstm", "jerk"): warm(),
+    # cold, these cost 1.13x and 1.76x at factor 1 and collided (3.3 % and 6.4 %); knob-only through their psi
+    # columns their knobs stayed short; warm with every weight learning the acceleration one still cost 1.29x and
+    # its knob missed, and both collided in one event at their worst factor (the full benchmark); with a knob
+    # branch they are their baselines at factor 1, meet the knob aims and collide at no factor (the knob-safety
+    # weight keeps the acceleration one's extreme factors from colliding)
+    ("lstm", "acceleration"): knob_branch(32, lr=0.003, comfort_weight=10.0, knob_safety_weight=20.0),
+    ("lstm", "jerk"): knob_branch(32, lr=0.003, comfort_weight=10.0, knob_safety_weight=20.0),
     # Edit_IDM, the reference at equal requests: cold it cost 1.26x, 1.63x and 1.10x IDM's at factor 1
     ("idm", "acceleration"): warm(PLAIN_IDM),
     # warm with every weight learning the jerk Edit_IDM still cost 1.19x; its knob fails either way (IDM is not
