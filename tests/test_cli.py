@@ -69,6 +69,7 @@ def test_criteria_options_reach_the_loader(tmp_path):
             ["benchmark", "bundled", "--knob-branch", "8", "--request", "absolute", "--out", "r"],
             "request='relative'",
         ),
+        (["simulate", "model.pt", "--psi", "1.2", "--out", "r"], "--psi needs at least two positive numbers"),
     ],
 )
 def test_errors_are_one_line_with_status_2(argv, message, tmp_path, monkeypatch, capsys):

@@ -189,14 +189,14 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     return 0
 
 
-def _factors(text: str) -> tuple[float, ...]:
-    """``"0.5,1,1.5"`` -> (0.5, 1.0, 1.5): positive psi multipliers."""
+def _factors(text: str, flag: str = "--factors") -> tuple[float, ...]:
+    """``"0.5,1,1.5"`` -> (0.5, 1.0, 1.5): positive psi multipliers, given as ``flag`` (named in the error)."""
     try:
         factors = tuple(float(x) for x in text.split(",") if x.strip())
     except ValueError:
-        raise EditFollowerError(f"--factors must be numbers separated by commas, got {text!r}") from None
+        raise EditFollowerError(f"{flag} must be numbers separated by commas, got {text!r}") from None
     if len(factors) < 2 or any(not f > 0 for f in factors):
-        raise EditFollowerError(f"--factors needs at least two positive numbers, got {text!r}")
+        raise EditFollowerError(f"{flag} needs at least two positive numbers, got {text!r}")
     return factors
 
 
@@ -222,9 +222,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from editfollower.sim.simulate import check_fleet
     from editfollower.sim.simulate_output import format_summary, simulate_command
 
-    check_fleet(len(_factors(args.psi)) if args.psi else 3, args.platoon)  # before any work
+    check_fleet(len(_factors(args.psi, "--psi")) if args.psi else 3, args.platoon)  # before any work
     conditioned = load_checkpoint(args.checkpoint).config.conditioned  # a bad checkpoint fails here, clearly
-    factors = _factors(args.psi) if args.psi else ((0.5, 1.0, 1.5) if conditioned else None)
+    factors = _factors(args.psi, "--psi") if args.psi else ((0.5, 1.0, 1.5) if conditioned else None)
     paths = simulate_command(
         args.checkpoint,
         args.lead,
