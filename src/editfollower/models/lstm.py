@@ -35,7 +35,8 @@ def encode(lstm: nn.LSTM, x: Tensor) -> tuple[Tensor, Tensor]:
 
 
 class LSTMFollower(CarFollowingModel):
-    """LSTM car-following model; the ``Edit_`` variant takes psi as a fifth input at every step.
+    """LSTM car-following model; the ``Edit_`` variant takes psi as a fifth input at every step, or through a knob
+    branch (:mod:`editfollower.models.knob_branch`) beside the baseline's network.
 
     The head sees the decoder state and the current standardized input (so gap and relative speed act on the
     command directly, not only through the recurrent state) and returns a bounded acceleration.
