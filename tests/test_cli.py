@@ -41,8 +41,8 @@ def test_criteria_options_reach_the_loader(tmp_path):
         (["info", "missing.parquet"], "missing.parquet: no such event store"),
         (["train", "bundled", "--model", "lstm", "--courtesy", "none", "--cah", "--out", "r"], "--cah applies to"),
         (
-            ["train", "bundled", "--model", "transformer", "--courtesy", "speed", "--knob-branch", "8", "--out", "r"],
-            "--knob-branch applies to --model lstm and lstm_idm only",
+            ["train", "bundled", "--model", "idm", "--courtesy", "speed", "--knob-branch", "8", "--out", "r"],
+            "--knob-branch applies to --model lstm, lstm_idm and transformer only",
         ),
         (["train", "bundled", "--model", "lstm", "--courtesy", "none", "--knob-branch", "8", "--out", "r"], "Edit_"),
         (

@@ -50,6 +50,9 @@ CONFIGS = {
     ),
     # a knob branch: its cell state travels as knob_h, knob_c
     "Edit_LSTM-knob-branch": ModelConfig("lstm", conditioned=True, metric="acceleration", hidden=8, knob_branch=4),
+    "Edit_Transformer-knob-branch": ModelConfig(
+        "transformer", conditioned=True, metric="acceleration", hidden=8, heads=2, decoder_layers=2, knob_branch=4
+    ),
     "Edit_LSTM_IDM-knob-branch": ModelConfig(
         "lstm_idm", conditioned=True, metric="acceleration", hidden=8, knob_branch=4
     ),

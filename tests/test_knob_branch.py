@@ -13,7 +13,7 @@ from editfollower.warm_start import psi_weight_masks, warm_start
 from editfollower.windows import Normalization, WindowBatch, make_windows
 from tests.helpers import make_event
 
-ARCHITECTURES = ("lstm", "lstm_idm")
+ARCHITECTURES = ("lstm", "lstm_idm", "transformer")
 
 
 @pytest.fixture(scope="module")
@@ -23,13 +23,13 @@ def windows() -> WindowBatch:
 
 
 def _branch_config(name: str, **options) -> ModelConfig:
-    return ModelConfig(name, hidden=8, conditioned=True, metric="acceleration", knob_branch=4, **options)
+    return ModelConfig(name, hidden=8, heads=2, conditioned=True, metric="acceleration", knob_branch=4, **options)
 
 
 def _warm(name: str, windows: WindowBatch) -> tuple[torch.nn.Module, torch.nn.Module]:
     """A perturbed baseline and a knob-branch Edit_ model warm-started from it."""
     torch.manual_seed(0)
-    baseline = build_model(ModelConfig(name, hidden=8), Normalization.fit(windows))
+    baseline = build_model(ModelConfig(name, hidden=8, heads=2), Normalization.fit(windows))
     with torch.no_grad():
         for p in baseline.parameters():
             p.add_(0.05 * torch.randn_like(p))
@@ -38,7 +38,7 @@ def _warm(name: str, windows: WindowBatch) -> tuple[torch.nn.Module, torch.nn.Mo
     return baseline.eval(), model.eval()
 
 
-def test_a_knob_branch_reads_the_request_relative_and_is_built_for_lstm_and_the_correcting_lstm_idm():
+def test_a_knob_branch_reads_the_request_relative_and_is_not_built_for_idm_or_a_per_event_lstm_idm():
     assert _branch_config("lstm_idm").request == "relative" and _branch_config("lstm").request == "relative"
     assert ModelConfig("lstm", knob_branch=4).knob_branch == 0  # a baseline has no knob
     for name, wrong in (
@@ -49,7 +49,7 @@ def test_a_knob_branch_reads_the_request_relative_and_is_built_for_lstm_and_the_
         with pytest.raises(ValueError, match="knob branch"):
             _branch_config(name, **wrong)
     with pytest.raises(ValueError, match="knob branch"):
-        ModelConfig("transformer", conditioned=True, metric="speed", knob_branch=4)
+        ModelConfig("idm", conditioned=True, metric="speed", knob_branch=4)
     with pytest.raises(ValueError, match="width"):
         ModelConfig("lstm", conditioned=True, metric="speed", knob_branch=-1)
 
@@ -65,8 +65,9 @@ def test_a_warm_knob_branch_model_is_its_baseline_at_factor_1_whatever_the_branc
         want = rollout(baseline, *args).command
         for p in model.knob.parameters():  # as if trained: the branch now moves the command
             p.add_(0.3 * torch.randn_like(p))
-        # to float32 rounding: the relative request reaches the branch as z(psi(z)) of about 1e-7, not exactly 0
-        torch.testing.assert_close(rollout(model, *args, observed).command, want, rtol=0, atol=1e-5)
+        # to float32 rounding: the relative request reaches the branch as z(psi(z)) of up to about 1e-6, not
+        # exactly 0, and the closed loop carries it on (most in the Transformer's)
+        torch.testing.assert_close(rollout(model, *args, observed).command, want, rtol=0, atol=1e-3)
         moved = rollout(model, *args, observed * 1.5).command
     assert (moved - want).abs().max() > 0.05
 
@@ -86,3 +87,15 @@ def test_the_fast_paths_leave_a_knob_branch_model_to_the_plain_loop(name, window
     psi = model.observed_psi(windows.history) * 1.2
     assert fastpath.inference_step(model, windows.history, psi, 10) is None
     assert fastpath.rollout(model, windows.history, windows.leader_speed, windows.dt, psi) is None
+
+
+def test_the_plain_loop_trains_a_knob_branch_through_the_closed_loop(windows):
+    """The branch's gradients reach it through the frozen network's closed loop (the Transformer's, the deepest)."""
+    _, model = _warm("transformer", windows)
+    with torch.no_grad():
+        for p in model.knob.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    psi = model.observed_psi(windows.history) * 1.3
+    out = rollout(model, windows.history, windows.leader_speed, windows.dt, psi)
+    out.gap.square().mean().backward()
+    assert model.knob.step_head.weight.grad.abs().max() > 0 and model.knob.encoder.weight_hh_l0.grad.abs().max() > 0

@@ -131,9 +131,9 @@ def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
         "--knob-branch",
         type=int,
         metavar="WIDTH",
-        help="per-step Edit_ lstm_idm: psi moves the baseline network's IDM parameters through a knob branch of "
-        "this width (the request relative; with --warm-start and --knob-only the model is its baseline at factor "
-        "1), 0 = psi is a network input [0]",
+        help="Edit_ lstm, transformer, per-step lstm_idm: psi moves the baseline network's command (lstm_idm: its "
+        "IDM parameters) through a knob branch of this width (the request relative; with --warm-start and "
+        "--knob-only the model is its baseline at factor 1), 0 = psi is a network input [0]",
     )
     g.add_argument(
         "--cah",

@@ -385,7 +385,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     )
     for flag, given, option in flags:
         if given and args.model not in ARCHITECTURE_OPTIONS[option]:
-            raise EditFollowerError(f"{flag} applies to --model {' and '.join(ARCHITECTURE_OPTIONS[option])} only")
+            *rest, last = ARCHITECTURE_OPTIONS[option]
+            names = f"{', '.join(rest)} and {last}" if rest else last
+            raise EditFollowerError(f"{flag} applies to --model {names} only")
     _set_threads(args.threads)
     options: dict[str, Any] = {"idm_per_step": not args.per_event, "cah": args.cah}
     if args.hidden is not None:

@@ -28,7 +28,8 @@ torch in onnxruntime. The state, per model:
 ``idm``                       ``idm_params`` (B, 6): the six fitted global parameters (``history`` only sets B).
 ``transformer``               ``step`` (B,) int64, tokens decoded so far, then per decoder layer ``i``:
                               ``key_i``, ``value_i`` (B, heads, max_steps, width / heads), a cache with a fixed
-                              capacity, and ``memory_key_i``, ``memory_value_i`` (B, heads, H, width / heads).
+                              capacity, and ``memory_key_i``, ``memory_value_i`` (B, heads, H, width / heads);
+                              with a knob branch then ``knob_h``, ``knob_c``, ``knob_event`` as for ``lstm``.
 ============================  ================================================================================
 
 Transformer (the choice where the task left room): torch's KV cache grows by one token per step; the ONNX state
@@ -272,7 +273,7 @@ class _TransformerBegin(_Graph):
 
     def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
         m, psi_ = self.model, self.read_psi(history, psi)
-        x = m.embed_history(m.inputs(history, psi_)) + m.positions[: history.shape[1]]
+        x = m.embed_history(m.network_inputs(history, psi_)) + m.positions[: history.shape[1]]
         for layer in m.encoder.layers:
             x = _encoder_layer(layer, x)
         memory = m.encoder_norm(x)  # (B, H, D)
@@ -283,6 +284,9 @@ class _TransformerBegin(_Graph):
             size = (1, layer.heads, self.max_steps, k.shape[-1])
             empty = [torch.zeros_like(history[:, 0, :1]).unsqueeze(-1).unsqueeze(-1).repeat(size) for _ in "kv"]
             state += [*empty, k, v]
+        if m.knob is not None:  # the branch's cell state and the event's offset
+            (knob_h, knob_c), knob_event = m.knob.begin(m.inputs(history, psi_), m.standardize_psi(psi_))
+            state += [knob_h, knob_c, knob_event]
         return self.carry(tuple(state), psi_)
 
 
@@ -335,10 +339,17 @@ class _TransformerStep(_Graph):
         capacity = state[0].shape[2]
         # the history's length H, then one position per decoded token
         position = slot + state[2].shape[2]
-        command, _ = m.step({"caches": caches, "position": position, "psi": self.psi(rest)}, observation)
+        step_state = {"caches": caches, "position": position, "psi": self.psi(rest)}
+        if m.knob is not None:  # knob_h, knob_c, knob_event after the caches
+            knob_h, knob_c, knob_event = rest[4 * len(m.decoder) : 4 * len(m.decoder) + 3]
+            step_state["knob"] = ((knob_h, knob_c), knob_event)
+        command, step_state = m.step(step_state, observation)  # TransformerFollower.step
         # past the capacity the token has no slot: NaN, not a silently wrong command
         command = torch.where(slot < capacity, _bounded(command), torch.full_like(command, math.nan))
         next_state = [t for cache in caches for t in (cache.k, cache.v, cache.memory_k, cache.memory_v)]
+        if m.knob is not None:
+            (knob_h, knob_c), knob_event = step_state["knob"]
+            next_state += [knob_h, knob_c, knob_event]
         return self.carry((command, slot + 1, *next_state), self.psi(rest))
 
 
@@ -367,6 +378,8 @@ def _architecture_graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Gra
         state = ["step"] + [
             f"{name}_{i}" for i in range(len(model.decoder)) for name in ("key", "value", "memory_key", "memory_value")
         ]
+        if model.knob is not None:  # the knob branch's state
+            state += ["knob_h", "knob_c", "knob_event"]
         return _TransformerBegin(model, max_steps), _TransformerStep(model), state
     raise EditFollowerError(f"ONNX export does not know the model class {type(model).__name__}")
 

@@ -215,9 +215,12 @@ class TrainingCache:
 
 def transformer_rollout(
     model: TransformerFollower, history: Tensor, leader_speed: Tensor, dt: float, psi: Tensor | None
-) -> Rollout:
+) -> Rollout | None:
     """The training rollout of a Transformer with :class:`TrainingCache` in every decoder layer: the model's own
-    ``begin`` and ``step``, the closed loop of :func:`editfollower.physics.closed_loop`."""
+    ``begin`` and ``step``, the closed loop of :func:`editfollower.physics.closed_loop`; None (the plain loop)
+    with a knob branch, whose training here kept about 0.17 GB more memory after every batch."""
+    if model.knob is not None:
+        return None
     state = model.begin(history, psi, cache=TrainingCache)
 
     def step(k: int, observation: Tensor) -> Tensor:

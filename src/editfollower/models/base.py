@@ -25,7 +25,7 @@ ARCHITECTURE_OPTIONS: dict[str, tuple[str, ...]] = {
     "idm_per_step": ("lstm_idm",),
     "idm_step_correction": ("lstm_idm",),
     "cah": ("idm", "lstm_idm"),
-    "knob_branch": ("lstm", "lstm_idm"),
+    "knob_branch": ("lstm", "lstm_idm", "transformer"),
 }
 #: How an Edit_ model reads a request (:attr:`ModelConfig.request`).
 REQUESTS: tuple[str, ...] = ("relative", "absolute")
@@ -74,11 +74,11 @@ class ModelConfig:
             is) or ``absolute`` (it sees ``z(psi)``). None: the architecture's :data:`DEFAULT_REQUEST`, or
             ``relative`` with a knob branch. A stored ``Edit_`` config without the field (older than it) loads as
             ``absolute``.
-        knob_branch: ``Edit_`` ``lstm`` and per-step (correcting) ``lstm_idm`` only: the width of a knob branch
-            (:mod:`editfollower.models.knob_branch`), a network of its own that moves the baseline network's
-            command (``lstm``) or IDM parameters (``lstm_idm``) by the relative request, while the baseline
-            network reads no psi; 0 (the default): psi is an input of the network itself. With a branch the
-            request must be relative, and at factor 1 the model is its baseline network.
+        knob_branch: ``Edit_`` ``lstm``, ``transformer`` and per-step (correcting) ``lstm_idm`` only: the width
+            of a knob branch (:mod:`editfollower.models.knob_branch`), a network of its own that moves the baseline
+            network's command (``lstm``, ``transformer``) or IDM parameters (``lstm_idm``) by the relative
+            request, while the baseline network reads no psi; 0 (the default): psi is an input of the network
+            itself. With a branch the request must be relative, and at factor 1 the model is its baseline network.
     """
 
     name: str
@@ -117,8 +117,10 @@ class ModelConfig:
             object.__setattr__(self, "idm_step_correction", True)
         if self.knob_branch:
             correcting = self.name == "lstm_idm" and self.idm_per_step and self.idm_step_correction
-            if not (correcting or self.name == "lstm"):
-                raise ValueError("a knob branch is built for lstm and the per-step (correcting) lstm_idm only")
+            if not (correcting or self.name in ("lstm", "transformer")):
+                raise ValueError(
+                    "a knob branch is built for lstm, transformer and the per-step (correcting) lstm_idm only"
+                )
             if self.request != "relative":
                 raise ValueError("a knob branch reads the request relative to the observed style: request='relative'")
 

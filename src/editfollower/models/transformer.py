@@ -22,6 +22,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from editfollower.models.base import CarFollowingModel, ModelConfig, bounded_acceleration
+from editfollower.models.knob_branch import KnobBranch
+from editfollower.types import N_STATE_FEATURES
 from editfollower.windows import Normalization
 
 MAX_POSITIONS = 1024  # history + horizon steps the positional table covers
@@ -111,8 +113,9 @@ class TransformerFollower(CarFollowingModel):
     def __init__(self, config: ModelConfig, normalization: Normalization) -> None:
         super().__init__(config, normalization)
         dim = config.hidden
-        self.embed_history = nn.Linear(self.n_inputs, dim)  # (B, H, n) -> (B, H, D)
-        self.embed_step = nn.Linear(self.n_inputs, dim)  # (B, n) -> (B, D)
+        n = N_STATE_FEATURES + int(config.conditioned and not config.knob_branch)  # a knob branch takes psi
+        self.embed_history = nn.Linear(n, dim)  # (B, H, n) -> (B, H, D)
+        self.embed_step = nn.Linear(n, dim)  # (B, n) -> (B, D)
         self.register_buffer("positions", sinusoidal_positions(MAX_POSITIONS, dim), persistent=False)
         layer = nn.TransformerEncoderLayer(
             dim, config.heads, 4 * dim, config.dropout, batch_first=True, norm_first=True
@@ -124,22 +127,29 @@ class TransformerFollower(CarFollowingModel):
         )
         self.decoder_norm = nn.LayerNorm(dim)
         # [decoded token, x] (B, D + n) -> raw command (B, 1)
-        self.head = nn.Sequential(nn.Linear(dim + self.n_inputs, dim), nn.Tanh(), nn.Linear(dim, 1))
+        self.head = nn.Sequential(nn.Linear(dim + n, dim), nn.Tanh(), nn.Linear(dim, 1))
+        # the knob branch: it reads the decoded token and offsets the raw command
+        self.knob = KnobBranch(self.n_inputs, config.knob_branch, 1, dim) if config.knob_branch else None
 
     def begin(self, history: Tensor, psi: Tensor | None, cache: Callable[[Tensor, Tensor], Cache] = KVCache) -> Any:
         """Encode the history (B, H, 4) raw; the state: each layer's ``cache`` (:class:`KVCache`, or a fast
-        path's), the next token's position and the psi (B,) raw the network reads (:meth:`request_input`)."""
+        path's), the next token's position and the psi (B,) raw the network reads (:meth:`request_input`), and
+        with a knob branch its cell's state ((B, knob_branch) x 2) and the event's offset of the raw command
+        (B, 1) (``knob``)."""
         psi = self.request_input(history, psi)
         n = history.shape[1]
-        x = self.embed_history(self.inputs(history, psi)) + self.positions[:n]
+        x = self.embed_history(self.network_inputs(history, psi)) + self.positions[:n]
         memory = self.encoder_norm(self.encoder(x))  # (B, H, D)
-        return {"caches": [cache(*layer.memory(memory)) for layer in self.decoder], "position": n, "psi": psi}
+        state = {"caches": [cache(*layer.memory(memory)) for layer in self.decoder], "position": n, "psi": psi}
+        if self.knob is not None:
+            state["knob"] = self.knob.begin(self.inputs(history, psi), self.standardize_psi(psi))
+        return state
 
     def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
         """observation (B, 4) raw -> acceleration (B,) [m/s^2]; the caches in ``state`` take the new token.
 
         ``state["position"]`` is the new token's position: an int, or a (B,) int64 tensor (the ONNX export)."""
-        x_in = self.inputs(observation, state["psi"])  # (B, n_inputs)
+        x_in = self.network_inputs(observation, state["psi"])  # (B, n)
         position = state["position"]
         if isinstance(position, int) and position >= MAX_POSITIONS:
             raise ValueError(f"transformer positions cover {MAX_POSITIONS} steps; the window is longer")
@@ -147,6 +157,11 @@ class TransformerFollower(CarFollowingModel):
         for layer, cache in zip(self.decoder, state["caches"], strict=True):
             x = layer(x, cache)
         h = self.decoder_norm(x)
-        command = bounded_acceleration(self.head(torch.cat([h, x_in], dim=-1)).squeeze(-1))
+        raw = self.head(torch.cat([h, x_in], dim=-1))  # (B, 1)
+        if self.knob is not None:  # the branch reads the decoded token and offsets the command
+            (branch, event_offset), psi = state["knob"], state["psi"]
+            offset, branch = self.knob.step(branch, self.inputs(observation, psi), h, self.standardize_psi(psi))
+            raw = raw + event_offset + offset
+            state["knob"] = (branch, event_offset)
         state["position"] = position + 1
-        return command, state
+        return bounded_acceleration(raw.squeeze(-1)), state
