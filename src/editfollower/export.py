@@ -285,7 +285,7 @@ class _TransformerBegin(_Graph):
             empty = [torch.zeros_like(history[:, 0, :1]).unsqueeze(-1).unsqueeze(-1).repeat(size) for _ in "kv"]
             state += [*empty, k, v]
         if m.knob is not None:  # the branch's cell state and the event's offset
-            (knob_h, knob_c), knob_event = m.knob.begin(m.inputs(history, psi_), m.standardize_psi(psi_))
+            (knob_h, knob_c), knob_event = m.knob_begin(history, psi_)
             state += [knob_h, knob_c, knob_event]
         return self.carry(tuple(state), psi_)
 

@@ -199,6 +199,18 @@ class CarFollowingModel(nn.Module):
         (``ModelConfig.knob_branch``), which reads :meth:`inputs` itself."""
         return self.standardize_state(state) if self.config.knob_branch else self.inputs(state, psi)
 
+    def knob_begin(self, history: Tensor, psi: Tensor) -> tuple[tuple[Tensor, Tensor], Tensor]:
+        """The model's knob branch (``self.knob``, :class:`~editfollower.models.knob_branch.KnobBranch`) begun on
+        the history (B, H, 4) raw and the psi the network reads (B,): its cell's state and the event's offsets."""
+        return self.knob.begin(self.inputs(history, psi), self.standardize_psi(psi))
+
+    def knob_step(
+        self, branch: tuple[Tensor, Tensor], observation: Tensor, psi: Tensor, context: Tensor
+    ) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """One step of the model's knob branch: observation (B, 4) raw, the psi the network reads (B,) and the
+        network's new hidden state ``context`` -> the step's offsets and the branch's next cell state."""
+        return self.knob.step(branch, self.inputs(observation, psi), context, self.standardize_psi(psi))
+
     def inputs(self, state: Tensor, psi: Tensor | None) -> Tensor:
         """Standardized model input (..., n_inputs) from raw ``state`` (..., 4) and raw ``psi`` (B,)."""
         x = self.standardize_state(state)

@@ -61,7 +61,7 @@ class LSTMFollower(CarFollowingModel):
         h, c = encode(self.encoder, self.network_inputs(history, psi))
         if self.knob is None:
             return h, c, psi
-        return h, c, psi, *self.knob.begin(self.inputs(history, psi), self.standardize_psi(psi))
+        return h, c, psi, *self.knob_begin(history, psi)
 
     def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
         """observation (B, 4) raw -> acceleration (B,) [m/s^2] and the next state."""
@@ -71,6 +71,6 @@ class LSTMFollower(CarFollowingModel):
         raw = self.head(torch.cat([h, x], dim=-1))  # (B, 1)
         if self.knob is not None:  # the branch reads the cell's new state and offsets the command
             branch, event_offset = knob
-            offset, branch = self.knob.step(branch, self.inputs(observation, psi), h, self.standardize_psi(psi))
+            offset, branch = self.knob_step(branch, observation, psi, h)
             raw, knob = raw + event_offset + offset, [branch, event_offset]
         return bounded_acceleration(raw.squeeze(-1)), (h, c, psi, *knob)

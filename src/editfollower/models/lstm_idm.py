@@ -104,7 +104,7 @@ class LSTMIDMFollower(CarFollowingModel):
         event_raw = self.raw_params(h, psi)
         if self.knob is None:
             return h, c, psi, event_raw, IDMParams.from_raw(event_raw)
-        knob_state, offsets = self.knob.begin(self.inputs(history, psi), self.standardize_psi(psi))
+        knob_state, offsets = self.knob_begin(history, psi)
         event_raw = event_raw + offsets
         return h, c, psi, event_raw, IDMParams.from_raw(event_raw), knob_state
 
@@ -115,9 +115,7 @@ class LSTMIDMFollower(CarFollowingModel):
             h, c = self.decoder(self.network_inputs(observation, psi), (h, c))
             raw = self.step_raw_params(h, psi, event_raw)
             if self.knob is not None:  # the branch reads the cell's new state and offsets the step's parameters
-                offsets, branch = self.knob.step(
-                    knob_state[0], self.inputs(observation, psi), h, self.standardize_psi(psi)
-                )
+                offsets, branch = self.knob_step(knob_state[0], observation, psi, h)
                 raw, knob_state = raw + offsets, [branch]
             params = IDMParams.from_raw(raw)
         gap, v_leader, v_follower = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))

@@ -142,7 +142,7 @@ class TransformerFollower(CarFollowingModel):
         memory = self.encoder_norm(self.encoder(x))  # (B, H, D)
         state = {"caches": [cache(*layer.memory(memory)) for layer in self.decoder], "position": n, "psi": psi}
         if self.knob is not None:
-            state["knob"] = self.knob.begin(self.inputs(history, psi), self.standardize_psi(psi))
+            state["knob"] = self.knob_begin(history, psi)
         return state
 
     def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
@@ -160,7 +160,7 @@ class TransformerFollower(CarFollowingModel):
         raw = self.head(torch.cat([h, x_in], dim=-1))  # (B, 1)
         if self.knob is not None:  # the branch reads the decoded token and offsets the command
             (branch, event_offset), psi = state["knob"], state["psi"]
-            offset, branch = self.knob.step(branch, self.inputs(observation, psi), h, self.standardize_psi(psi))
+            offset, branch = self.knob_step(branch, observation, psi, h)
             raw = raw + event_offset + offset
             state["knob"] = (branch, event_offset)
         state["position"] = position + 1
