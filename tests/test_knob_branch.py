@@ -66,8 +66,10 @@ def test_a_warm_knob_branch_model_is_its_baseline_at_factor_1_whatever_the_branc
         for p in model.knob.parameters():  # as if trained: the branch now moves the command
             p.add_(0.3 * torch.randn_like(p))
         # to float32 rounding: the relative request reaches the branch as z(psi(z)) of up to about 1e-6, not
-        # exactly 0, and the closed loop carries it on (most in the Transformer's)
-        torch.testing.assert_close(rollout(model, *args, observed).command, want, rtol=0, atol=1e-3)
+        # exactly 0, and the closed loop carries it on (measured: 2e-6 m/s^2 for the LSTMs, 1.5e-4 for the
+        # Transformer's, here with a randomly perturbed branch)
+        atol = 1e-3 if name == "transformer" else 1e-5
+        torch.testing.assert_close(rollout(model, *args, observed).command, want, rtol=0, atol=atol)
         moved = rollout(model, *args, observed * 1.5).command
     assert (moved - want).abs().max() > 0.05
 
