@@ -190,6 +190,12 @@ class CarFollowingModel(nn.Module):
         """Features per step: ``[gap, v_leader, v_follower, dv]`` plus psi for an ``Edit_`` model."""
         return N_STATE_FEATURES + int(self.config.conditioned)
 
+    @property
+    def n_network_inputs(self) -> int:
+        """Features per step the model's own network reads (:meth:`network_inputs`): :attr:`n_inputs`, without psi
+        beside a knob branch, which takes psi instead."""
+        return N_STATE_FEATURES + int(self.config.conditioned and not self.config.knob_branch)
+
     def standardize_state(self, state: Tensor) -> Tensor:
         """Standardized ``[gap, v_leader, v_follower, dv]`` (..., 4) from the raw ``state`` (..., 4)."""
         return (state - self.state_mean) / self.state_std

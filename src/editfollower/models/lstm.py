@@ -13,7 +13,6 @@ from torch import Tensor, nn
 
 from editfollower.models.base import CarFollowingModel, ModelConfig, bounded_acceleration
 from editfollower.models.knob_branch import KnobBranch
-from editfollower.types import N_STATE_FEATURES
 from editfollower.windows import Normalization
 
 
@@ -45,7 +44,7 @@ class LSTMFollower(CarFollowingModel):
     def __init__(self, config: ModelConfig, normalization: Normalization) -> None:
         super().__init__(config, normalization)
         hidden = config.hidden
-        n = N_STATE_FEATURES + int(config.conditioned and not config.knob_branch)  # a knob branch takes psi
+        n = self.n_network_inputs  # without psi beside a knob branch
         self.encoder = history_lstm(config, n)  # (B, H, n) -> (B, hidden) x 2
         self.decoder = nn.LSTMCell(n, hidden)  # (B, n), state (B, hidden) x 2
         # [h, x] (B, hidden + n) -> raw command (B, 1)

@@ -40,8 +40,8 @@ class LSTMIDMFollower(CarFollowingModel):
     def __init__(self, config: ModelConfig, normalization: Normalization) -> None:
         super().__init__(config, normalization)
         hidden = config.hidden
-        reads_psi = config.conditioned and not config.knob_branch  # else a knob branch takes psi (built last)
-        n_network = N_STATE_FEATURES + int(reads_psi)
+        n_network = self.n_network_inputs  # without psi beside a knob branch (built last)
+        reads_psi = n_network > N_STATE_FEATURES
         self.encoder = history_lstm(config, n_network)  # (B, H, n) -> (B, hidden) x 2
         self.decoder = nn.LSTMCell(n_network, hidden) if config.idm_per_step else None
         # [h, z] -> features (B, hidden): the trunk sees psi directly as well as through the encoder

@@ -23,7 +23,6 @@ from torch import Tensor, nn
 
 from editfollower.models.base import CarFollowingModel, ModelConfig, bounded_acceleration
 from editfollower.models.knob_branch import KnobBranch
-from editfollower.types import N_STATE_FEATURES
 from editfollower.windows import Normalization
 
 MAX_POSITIONS = 1024  # history + horizon steps the positional table covers
@@ -113,7 +112,7 @@ class TransformerFollower(CarFollowingModel):
     def __init__(self, config: ModelConfig, normalization: Normalization) -> None:
         super().__init__(config, normalization)
         dim = config.hidden
-        n = N_STATE_FEATURES + int(config.conditioned and not config.knob_branch)  # a knob branch takes psi
+        n = self.n_network_inputs  # without psi beside a knob branch
         self.embed_history = nn.Linear(n, dim)  # (B, H, n) -> (B, H, D)
         self.embed_step = nn.Linear(n, dim)  # (B, n) -> (B, D)
         self.register_buffer("positions", sinusoidal_positions(MAX_POSITIONS, dim), persistent=False)
