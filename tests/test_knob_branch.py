@@ -84,11 +84,14 @@ def test_knob_only_training_of_a_knob_branch_model_moves_the_branch_alone(name, 
 
 
 @pytest.mark.parametrize("name", ARCHITECTURES)
-def test_the_fast_paths_leave_a_knob_branch_model_to_the_plain_loop(name, windows):
+def test_the_lstm_fast_paths_leave_a_knob_branch_model_to_the_plain_loop(name, windows):
+    """The Transformer's training fast path runs its own begin/step and takes a branch (its equivalence and
+    memory: tests/test_physics_speed_equivalence.py); the LSTMs' fast paths are written for the plain cells."""
     _, model = _warm(name, windows)
     psi = model.observed_psi(windows.history) * 1.2
     assert fastpath.inference_step(model, windows.history, psi, 10) is None
-    assert fastpath.rollout(model, windows.history, windows.leader_speed, windows.dt, psi) is None
+    trained = fastpath.rollout(model, windows.history, windows.leader_speed, windows.dt, psi)
+    assert (trained is None) == (name != "transformer")
 
 
 def test_the_plain_loop_trains_a_knob_branch_through_the_closed_loop(windows):

@@ -304,3 +304,28 @@ def test_transformer_training_cache_equals_the_plain_cache_float64(conditioned, 
     with fastpath.disabled():
         _run(model, windows, "rollout", torch.float64)
     assert len(caches) == model.config.decoder_layers  # switched off: the plain cache
+
+
+def test_transformer_training_cache_trains_a_frozen_network_s_knob_branch_and_frees_its_caches(windows, monkeypatch):
+    """Knob-only, the encoder wants no gradient and no sink backward collects the cross-attention's: the fast path
+    still gives the plain loop's outputs and branch gradients, and after the backward no layer cache stays alive
+    (before, the saved queries' graph held its cache in a cycle: about 0.17 GB a batch)."""
+    import gc
+
+    from editfollower.fastpath import transformer as fast_transformer
+
+    model = _model("transformer", "relative", windows, torch.float64, hidden=8, heads=2, knob_branch=4)
+    for name, p in model.named_parameters():
+        p.requires_grad_(name.startswith("knob."))
+    got = _run(model, windows, "rollout", torch.float64)
+    want = _run(model, windows, "reference", torch.float64)
+    _assert_close(got[0], want[0], rtol=1e-12, atol=1e-12)
+    assert want[1] and set(got[1]) == set(want[1])
+    for key, grad in want[1].items():
+        torch.testing.assert_close(got[1][key], grad, rtol=1e-10, atol=1e-12, msg=key)
+    del got
+    gc.collect()
+    assert not [o for o in gc.get_objects() if isinstance(o, fast_transformer.LayerCache)]
+    caches = _count_made(monkeypatch, fast_transformer.TrainingCache)
+    _run(model, windows, "rollout", torch.float64)
+    assert len(caches) == model.config.decoder_layers  # the fast path ran

@@ -29,6 +29,8 @@ class LayerCache:
 
     def __init__(self, memory_k: Tensor, memory_v: Tensor) -> None:
         """memory_k, memory_v: (B*heads, H, d) cross-attention keys and values of the encoded history."""
+        # a frozen encoder (knob-only training) wants no key/value gradients, and no sink backward collects them
+        self.memory_wants_grad = memory_k.requires_grad or memory_v.requires_grad
         self.memory_k, self.memory_v = memory_k.detach(), memory_v.detach()
         self.k: Tensor | None = None
         self.v: Tensor | None = None
@@ -92,7 +94,10 @@ class LayerCache:
     def memory_backward(self, d_out: Tensor, q: Tensor, p: Tensor, scale: float) -> Tensor:
         """Gradient of one step's cross-attention query; the history's key/value gradients are collected."""
         d_q, d_scores = attend_backward(d_out, q, p, self.memory_k, self.memory_v, scale)
-        self.memory_pending.append((d_scores, q, p, d_out))
+        if not self.memory_wants_grad:
+            return d_q
+        # detached: the saved query carries its graph, whose nodes hold this cache (a cycle gc cannot see)
+        self.memory_pending.append((d_scores, q.detach(), p, d_out))
         if len(self.memory_pending) == self.CHUNK:
             self.flush_memory()
         return d_q
@@ -215,12 +220,9 @@ class TrainingCache:
 
 def transformer_rollout(
     model: TransformerFollower, history: Tensor, leader_speed: Tensor, dt: float, psi: Tensor | None
-) -> Rollout | None:
+) -> Rollout:
     """The training rollout of a Transformer with :class:`TrainingCache` in every decoder layer: the model's own
-    ``begin`` and ``step``, the closed loop of :func:`editfollower.physics.closed_loop`; None (the plain loop)
-    with a knob branch, whose training here kept about 0.17 GB more memory after every batch."""
-    if model.knob is not None:
-        return None
+    ``begin`` and ``step``, the closed loop of :func:`editfollower.physics.closed_loop`."""
     state = model.begin(history, psi, cache=TrainingCache)
 
     def step(k: int, observation: Tensor) -> Tensor:
