@@ -11,8 +11,11 @@ Each model runs with its fast paths on (:mod:`editfollower.fastpath`) and off (`
 two alternating iteration by iteration so that both see the same machine load; after warm-up the best (least
 disturbed) of the timed iterations is printed, and their ratio. Compare figures within one run only.
 
+With ``--knob-branch WIDTH`` each architecture that takes one adds an ``Edit_`` row with a knob branch of that
+width trained knob-only (the branch alone learns, as its recipes train it).
+
 Run by hand: ``python benchmarks/train_speed.py [--models lstm transformer] [--batch 128] [--iters 5]
-[--threads 1] [--device cuda] [--profile Edit_lstm]``.
+[--threads 1] [--device cuda] [--knob-branch 32] [--profile Edit_lstm]``.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from editfollower.bundled import bundled
 from editfollower.data import load_events
 from editfollower.models import ModelConfig, build_model
 from editfollower.train import TrainConfig, training_loss
+from editfollower.warm_start import train_knob_only
 from editfollower.windows import Normalization, WindowBatch, make_windows
 
 MODELS = ("idm", "lstm", "lstm_idm", "transformer")
@@ -49,8 +53,9 @@ def load_windows() -> WindowBatch:
     return make_windows(events, stride_s=1.0)
 
 
-def variants(names: list[str], sizes: dict[str, int]) -> list[tuple[str, ModelConfig, int]]:
-    """(label, config, extra_requests) rows: the baseline, then Edit_ with the default and with 0 extra requests."""
+def variants(names: list[str], sizes: dict[str, int], knob_branch: int = 0) -> list[tuple[str, ModelConfig, int]]:
+    """(label, config, extra_requests) rows: the baseline, then Edit_ with the default and with 0 extra requests,
+    and with ``knob_branch`` > 0 an Edit_ row with a knob branch of that width where the architecture takes one."""
     rows = []
     for name in names:
         rows.append((name, ModelConfig(name=name, **sizes), 0))
@@ -58,6 +63,9 @@ def variants(names: list[str], sizes: dict[str, int]) -> list[tuple[str, ModelCo
             edit = ModelConfig(name=name, conditioned=True, metric=METRIC, **sizes)
             rows.append((f"Edit_{name}", edit, DEFAULTS.extra_requests))
             rows.append((f"Edit_{name}", edit, 0))
+            if knob_branch:
+                branch = dataclasses.replace(edit, knob_branch=knob_branch, request="relative")
+                rows.append((f"Edit_{name} branch", branch, DEFAULTS.extra_requests))
     return rows
 
 
@@ -65,10 +73,12 @@ def make_step(
     config: ModelConfig, normalization: Normalization, batch: WindowBatch, extra: int, device: str
 ) -> Callable[[], None]:
     """One training iteration of a fresh model on ``batch``, as the trainer runs it (its loss and defaults,
-    ``extra`` extra requests)."""
+    ``extra`` extra requests); a knob-branch model knob-only."""
     torch.manual_seed(0)
     model = build_model(config, normalization).to(device)
     model.train()
+    if config.knob_branch:
+        train_knob_only(model)
     train = dataclasses.replace(DEFAULTS, extra_requests=extra)
     optimizer = torch.optim.Adam(model.parameter_groups(train.lr))
     generator = torch.Generator().manual_seed(0)
@@ -124,6 +134,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--hidden", type=int, help="override ModelConfig.hidden (LSTM size / transformer width)")
+    parser.add_argument("--knob-branch", type=int, default=0, metavar="WIDTH", help="add knob-branch Edit_ rows")
     parser.add_argument("--profile", metavar="MODEL", help="profile one model instead, e.g. Edit_lstm or lstm")
     parser.add_argument("--tool", choices=("torch", "cprofile"), default="torch", help="profiler for --profile")
     parser.add_argument("--rows", type=int, default=25, help="rows of the profile summary")
@@ -151,15 +162,15 @@ def main() -> None:
         return
 
     print(
-        f"{'model':<18} {'extra':>5} {'rollout B':>9} {'fast ms':>8} {'plain ms':>8} "
+        f"{'model':<24} {'extra':>5} {'rollout B':>9} {'fast ms':>8} {'plain ms':>8} "
         f"{'fast w/s':>9} {'plain w/s':>9} {'ratio':>6}"
     )
-    for label, config, extra in variants(args.models, sizes):
+    for label, config, extra in variants(args.models, sizes, args.knob_branch):
         step = make_step(config, normalization, batch, extra, args.device)
         fast, plain = time_fast_and_plain(step, args.warmup, args.iters)
         rollout_rows = len(batch) * (1 + extra)
         print(
-            f"{label:<18} {extra:>5} {rollout_rows:>9} {1e3 * fast:>8.1f} {1e3 * plain:>8.1f} "
+            f"{label:<24} {extra:>5} {rollout_rows:>9} {1e3 * fast:>8.1f} {1e3 * plain:>8.1f} "
             f"{len(batch) / fast:>9.0f} {len(batch) / plain:>9.0f} {plain / fast:>6.2f}"
         )
 

@@ -124,6 +124,10 @@ RECIPES: dict[tuple[str, str | None], Recipe] = {
     # weight keeps the acceleration one's extreme factors from colliding)
     ("lstm", "acceleration"): knob_branch(32, lr=0.003, comfort_weight=10.0, knob_safety_weight=20.0),
     ("lstm", "jerk"): knob_branch(32, lr=0.003, comfort_weight=10.0, knob_safety_weight=20.0),
+    # cold, it cost 1.29x at factor 1 and collided in one event (seed 1); warm with every weight learning 1.85x
+    # (seed 0), knob-only through its psi columns its knob stayed short (under 0.7); with a knob branch it is its
+    # baseline at factor 1, meets the knob aims and collides at no factor (the headway recipe's knob-safety weight)
+    ("transformer", "acceleration"): knob_branch(32, lr=0.003, comfort_weight=10.0, knob_safety_weight=0.1667),
     # Edit_IDM, the reference at equal requests: cold it cost 1.26x, 1.63x and 1.10x IDM's at factor 1
     ("idm", "acceleration"): warm(PLAIN_IDM),
     # warm with every weight learning the jerk Edit_IDM still cost 1.19x; its knob fails either way (IDM is not
