@@ -334,9 +334,9 @@ def _add_model_verbs(sub: Any) -> None:
         "--no-recipes",
         dest="recipes",
         action="store_false",
-        help="train every Edit_ run with the shared settings; by default the leak-free headway Edit_LSTM and"
-        " Edit_Transformer train with their measured recipes (warm, knob-only, knob safety; benchmark.md lists"
-        " them)",
+        help="train every Edit_ run with the shared settings; by default the leak-free runs of the models whose"
+        " aims the shared settings miss train with their measured recipes (experiments/recipes.py: warm starts,"
+        " knob-only, knob branches, knob safety; benchmark.md lists those it used)",
     )
     p.add_argument(
         "--shard",
