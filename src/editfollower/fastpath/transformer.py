@@ -92,7 +92,8 @@ class LayerCache:
         return d_q, d_k, d_v
 
     def memory_backward(self, d_out: Tensor, q: Tensor, p: Tensor, scale: float) -> Tensor:
-        """Gradient of one step's cross-attention query; the history's key/value gradients are collected."""
+        """Gradient of one step's cross-attention query; the history's key/value gradients are collected where the
+        keys want them."""
         d_q, d_scores = attend_backward(d_out, q, p, self.memory_k, self.memory_v, scale)
         if not self.memory_wants_grad:
             return d_q
