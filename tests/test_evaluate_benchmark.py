@@ -641,3 +641,20 @@ def test_the_acceleration_edit_lstm_trains_a_knob_branch_and_drives_as_its_basel
     base = strict_json((out / "runs/seed0/lstm/evaluation.json").read_text())
     assert edit["psi_anchor"]["spacing_mse"] == pytest.approx(base["recorded"]["spacing_mse"], rel=1e-5)
     assert edit["controllability"]["behaved_ratio"] != pytest.approx(1.0)  # the branch learned something
+
+
+def test_the_acceleration_edit_lstm_idm_trains_a_knob_branch_with_its_network_learning_beside_it(events, tmp_path):
+    """Its recipe: warm, a knob branch, every weight learning (not knob-only), so the fine-tuned network departs
+    from its baseline's while the branch's heads learn from zero."""
+    out = tmp_path / "bench"
+    options = dict(seeds=1, models=["lstm_idm"], metrics=["acceleration"], model_options={"hidden": 8}, progress=False)
+    run_benchmark(events, out, train_config=TINY, log=lambda line: None, **options)
+    spec = strict_json((out / "runs/seed0/edit_lstm_idm_acceleration/run.json").read_text())
+    assert spec["model_config"]["knob_branch"] == 32 and spec["model_config"]["request"] == "relative"
+    assert not spec["train_config"]["knob_only"] and spec["train_config"]["warm_start"]
+    assert spec["train_config"]["lr"] == 0.003
+    edit = load_checkpoint(out / "runs/seed0/edit_lstm_idm_acceleration/model.pt").model.state_dict()
+    base = load_checkpoint(out / "runs/seed0/lstm_idm/model.pt").model.state_dict()
+    assert not torch.equal(edit["encoder.weight_hh_l0"], base["encoder.weight_hh_l0"])  # the network learned
+    assert edit["knob.step_head.weight"].abs().sum() > 0  # and so did the branch
+    assert all(name.startswith("knob.") for name in set(edit) - set(base))

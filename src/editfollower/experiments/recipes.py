@@ -16,10 +16,12 @@ when cold; warm-started with every weight learning, only ``Edit_IDM`` (jerk) sti
 weight learning"), so it trains knob-only: at factor 1 it is the fitted IDM, and its knob fails either way. The
 per-step ``Edit_LSTM_IDM`` (speed) missed its knob cold; knob-only it needs a learning rate of 1e-2 (at 1e-3 the
 knob stayed short), and so does the jerk ``Edit_Transformer``, with the headway one's knob-safety weight
-("Knob-only at a higher learning rate"). The acceleration and jerk ``Edit_LSTM_IDM`` train cold ("The per-step
-LSTM_IDM corrects the event's parameters"). The acceleration and jerk ``Edit_LSTM`` cost at factor 1 cold and
-warm, and knob-only through their psi columns their knobs stayed short; they train knob-only with a knob branch
-beside their baseline's network ("The knob branch"). The paper's recipe (``anchor="recorded"``) takes no recipe:
+("Knob-only at a higher learning rate"). The jerk ``Edit_LSTM_IDM`` trains cold ("The per-step LSTM_IDM corrects
+the event's parameters"). The acceleration and jerk ``Edit_LSTM`` cost at factor 1 cold and warm, and knob-only
+through their psi columns their knobs stayed short; they train knob-only with a knob branch beside their
+baseline's network ("The knob branch"). The acceleration ``Edit_LSTM_IDM`` cost 1.34x cold, and its knob stayed
+short knob-only through a branch: it trains warm with a branch and every weight learning ("The knob branch with
+the network learning"). The paper's recipe (``anchor="recorded"``) takes no recipe:
 its tables are the paper's. Nor does the main job (``pipeline``), whose own settings (the per-event ACC-model
 LSTM_IDM) meet the aims without one.
 """
@@ -91,10 +93,14 @@ def knob_only(measured_on: Mapping[str, Any] | None = None, **train: Any) -> Rec
     return replace(recipe, train={"knob_only": True, **recipe.train})
 
 
-def knob_branch(width: int, measured_on: Mapping[str, Any] | None = None, **train: Any) -> Recipe:
+def knob_branch(
+    width: int, measured_on: Mapping[str, Any] | None = None, *, frozen: bool = True, **train: Any
+) -> Recipe:
     """:func:`knob_only` with a knob branch of ``width`` (:mod:`editfollower.models.knob_branch`) as the psi
-    weights: the baseline's network stays as trained and reads no psi, the branch alone learns."""
-    recipe = knob_only(measured_on, **train)
+    weights: the baseline's network stays as trained and reads no psi, the branch alone learns. ``frozen=False``:
+    :func:`warm` with the branch, the baseline's network learning beside it (still reading no psi), so at factor 1
+    the model drives as the fine-tuned network."""
+    recipe = (knob_only if frozen else warm)(measured_on, **train)
     return replace(recipe, model={**recipe.model, "knob_branch": width})
 
 
@@ -113,10 +119,12 @@ RECIPES: dict[tuple[str, str | None], Recipe] = {
     ("lstm_idm", "headway"): knob_only(PER_STEP_LSTM_IDM),
     # cold, its knob missed (sweep Spearman 0.87); knob-only at the shared lr 1e-3 it stayed short (Spearman 0.86
     # and 0.82 on two seeds), at 1e-2 it meets the knob aims (re-estimating form; correcting: Spearman 0.93);
-    # the acceleration and jerk Edit_LSTM_IDM train cold: knob-only their knobs stayed short (0.15-0.85), warm
-    # with every weight learning they cost more than cold, and with a knob branch the acceleration knob stayed
-    # short too (Spearman 0.84-0.86)
+    # the jerk Edit_LSTM_IDM trains cold: knob-only its knob stayed short
     ("lstm_idm", "speed"): knob_only(PER_STEP_LSTM_IDM, lr=0.01),
+    # cold it cost 1.34x at factor 1; knob-only its knob stayed short through the psi columns (0.15-0.47) and
+    # through a knob branch (0.84-0.87), and warm with every weight learning through the psi columns (0.79); a
+    # knob branch with the network learning beside it meets the knob aims at 1.02x
+    ("lstm_idm", "acceleration"): knob_branch(32, PER_STEP_LSTM_IDM, frozen=False, lr=0.003),
     # cold, these cost 1.13x and 1.76x at factor 1 and collided (3.3 % and 6.4 %); knob-only through their psi
     # columns their knobs stayed short; warm with every weight learning the acceleration one still cost 1.29x and
     # its knob missed, and both collided in one event at their worst factor (the full benchmark); with a knob
