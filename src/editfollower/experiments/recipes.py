@@ -123,7 +123,8 @@ RECIPES: dict[tuple[str, str | None], Recipe] = {
     ("lstm_idm", "speed"): knob_only(PER_STEP_LSTM_IDM, lr=0.01),
     # cold it cost 1.34x at factor 1; knob-only its knob stayed short through the psi columns (0.15-0.47) and
     # through a knob branch (0.84-0.87), and warm with every weight learning through the psi columns (0.79); a
-    # knob branch with the network learning beside it meets the knob aims at 1.02x
+    # knob branch with the network learning beside it meets the knob aims at 1.02x (weight seeds 7 and 13: 1.47x
+    # and 1.58x, cold 1.74x at seed 7; the network at 1e-3 beside the branch at 3e-3 gave 1.23x)
     ("lstm_idm", "acceleration"): knob_branch(32, PER_STEP_LSTM_IDM, frozen=False, lr=0.003),
     # cold, these cost 1.13x and 1.76x at factor 1 and collided (3.3 % and 6.4 %); knob-only through their psi
     # columns their knobs stayed short; warm with every weight learning the acceleration one still cost 1.29x and
