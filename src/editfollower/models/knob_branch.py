@@ -4,11 +4,12 @@ An ``Edit_`` model with a knob branch (``ModelConfig.knob_branch`` > 0) is its b
 psi, plus this branch. The branch reads the standardized state, the request's departure ``z`` from the style the
 history shows (the model reads its request relative) and, per step, the baseline network's hidden state; it
 returns offsets of the baseline's outputs times ``z``. Asked for the driver's own style (``z = 0``, to the float32
-rounding of the request's log/exp round trip) the offsets vanish, so the model drives as its baseline whatever the
-branch learned: the knob costs nothing at factor 1 by construction. Warm-started and trained knob-only, the
-baseline's weights stay as they were trained and the branch alone learns; unlike the psi input columns of the plain
-``Edit_`` form, it has a state of its own to shape a horizon's acceleration variation with (docs/results.md, "The
-knob branch").
+rounding of the request's log/exp round trip) the offsets vanish, so the model drives as the network beside the
+branch whatever the branch learned. Warm-started and trained knob-only, that network's weights stay as the
+baseline's were trained and the branch alone learns: the knob costs nothing at factor 1 by construction. Unlike
+the psi input columns of the plain ``Edit_`` form, the branch has a state of its own to shape a horizon's
+acceleration variation with (docs/results.md, "The knob branch"); where the network learns beside it (a warm start
+without knob-only), factor 1 is the fine-tuned network's.
 
 The output heads start at zero (no offset yet) and the cells at PyTorch's random initialization: a zero cell would
 keep a zero state, through which no gradient reaches the heads.
