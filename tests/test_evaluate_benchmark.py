@@ -45,6 +45,7 @@ from editfollower.experiments.recipes import RECIPES, Recipe, recipe_for
 from editfollower.experiments.records import read_results
 from editfollower.metrics import run, spacing_mse
 from editfollower.models import ModelConfig
+from editfollower.models.knob_branch import KNOB_BRANCH
 from editfollower.tables import (
     Cell,
     accuracy_table,
@@ -656,5 +657,5 @@ def test_the_acceleration_edit_lstm_idm_trains_a_knob_branch_with_its_network_le
     edit = load_checkpoint(out / "runs/seed0/edit_lstm_idm_acceleration/model.pt").model.state_dict()
     base = load_checkpoint(out / "runs/seed0/lstm_idm/model.pt").model.state_dict()
     assert not torch.equal(edit["encoder.weight_hh_l0"], base["encoder.weight_hh_l0"])  # the network learned
-    assert edit["knob.step_head.weight"].abs().sum() > 0  # and so did the branch
-    assert all(name.startswith("knob.") for name in set(edit) - set(base))
+    assert edit[f"{KNOB_BRANCH}.step_head.weight"].abs().sum() > 0  # and so did the branch
+    assert all(name.startswith(f"{KNOB_BRANCH}.") for name in set(edit) - set(base))
