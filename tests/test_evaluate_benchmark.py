@@ -450,6 +450,15 @@ def test_benchmark_end_to_end_and_resume(events, tmp_path):
     assert "Spacing MSE" in (out / "benchmark.md").read_text() and "min wall time" in (out / "benchmark.md").read_text()
     assert len(list(csv.DictReader(io.StringIO((out / "results.csv").read_text())))) == 4
     assert any("Edit_LSTM_IDM (headway): 1 epochs" in line and "sweep Spearman" in line for line in lines)
+    # the records say from each run's log when its validation sweep first met the aims (a baseline never sweeps)
+    for record in first.records:
+        (row,) = csv.DictReader(io.StringIO((out / "runs" / record["run_id"] / "log.csv").read_text()))
+        met = float(row["val_knob_shortfall"]) == 0 and float(row["val_comfort_shortfall"]) == 0
+        assert record["train_aims_epoch"] == (1 if met else None), record["run_id"]
+        assert record["train_aims_seconds"] == (pytest.approx(float(row["seconds"])) if met else None)
+    (idm,) = [r for r in first.records if r["run_id"] == "seed0/idm"]
+    assert idm["train_aims_epoch"] is None and idm["train_aims_seconds"] is None
+    assert "| Model | Epochs run | Kept epoch |" in (out / "table_training.md").read_text()
     stamp = (out / "runs/seed0/idm/model.pt").stat().st_mtime_ns
 
     lines.clear()

@@ -346,7 +346,8 @@ def test_every_edit_model_is_judged_against_edit_idm_at_the_same_request(tmp_pat
     text = result.html_path.read_text()
     assert "Spacing MSE at equal requests" in text
     assert '<th scope="col">vs Edit_IDM, median psi</th>' in text and '<th scope="col">vs IDM, median psi</th>' in text
-    rows = re.findall(r"<tr><td>(Edit_[A-Z_]+)</td>(.*?)</tr>", text)
+    before_training = text[: text.index("Training, mean ± sd")]  # the training table comes after it
+    rows = re.findall(r"<tr><td>(Edit_[A-Z_]+)</td>(.*?)</tr>", before_training)
     equal = [(label, re.findall(r'<td class="num">(?:<strong>)?([^<]*)', cells)) for label, cells in rows][-2:]
     # Edit_LSTM: 35.8 / 30 with the recorded psi, 52.9 / 40 at the median, no history figure of its own;
     # against IDM (38.4 and 42.8 m^2 over the two seeds) Edit_IDM's 30 is 0.781 and 0.701
@@ -483,8 +484,8 @@ def test_report_in_headless_chromium(full_run: Path, tmp_path: Path) -> None:
         wide = images[0]  # summary.png, 2000 px: scaled down to the page by max-width
         assert wide["natural"] == 2000 and 0 < wide["shown"] <= page_width < 2000
 
-        # labels counts, accuracy, safety, equal requests, controllability, start/finish, versions, steps
-        assert len(driver.find_elements(By.TAG_NAME, "table")) == 8
+        # labels counts, accuracy, safety, equal requests, training, controllability, start/finish, versions, steps
+        assert len(driver.find_elements(By.TAG_NAME, "table")) == 9
         assert driver.find_elements(By.XPATH, "//th[normalize-space()='Spacing MSE']")
         assert driver.find_elements(By.XPATH, "//td/strong[normalize-space()='40.6 ± 3.1']")
         assert driver.find_element(By.CSS_SELECTOR, "#controllability h2").text == "Controllability"

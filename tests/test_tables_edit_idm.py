@@ -91,7 +91,7 @@ def test_equal_request_table_in_every_format_and_in_the_benchmark_tables():
     assert rows[1]["vs Edit_IDM, recorded psi"] == "" and float(rows[2]["vs Edit_IDM, recorded psi"]) == 0.5
     assert r"Edit\_LSTM & 0.5 $\pm$ 0 & 1.35 $\pm$ 0.21 & 0.5" in to_latex(table)
     tables = benchmark_tables(RECORDS)
-    assert list(tables) == ["accuracy", "safety", "equal_requests"]
+    assert list(tables) == ["accuracy", "safety", "equal_requests", "training"]
     assert to_markdown(tables["equal_requests"]) == to_markdown(table)
 
 
@@ -110,7 +110,7 @@ def test_edit_idm_rows_sit_with_the_other_edit_models():
 def test_no_equal_request_table_without_an_edit_model_or_a_reference():
     baselines = [r for r in RECORDS if not r["conditioned"]]
     assert equal_request_table(baselines) is None
-    assert list(benchmark_tables(baselines)) == ["accuracy", "safety"]
+    assert list(benchmark_tables(baselines)) == ["accuracy", "safety", "training"]
     no_reference = [r for r in RECORDS if r["name"] == "lstm"]
     assert equal_request_table(no_reference) is None
     only_edit_idm = [r for r in RECORDS if r["name"] == "idm" and r["conditioned"]]

@@ -93,6 +93,36 @@ def write_log(path: Path, log: list[dict[str, float]]) -> None:
     atomic_write(path, write, ".csv")
 
 
+def read_log(path: Path) -> list[dict[str, float]]:
+    """The rows of a run's ``log.csv`` as numbers (NaN for an empty cell or a column the file lacks); empty where
+    the file is missing or cannot be read (a run not started, or foreign files)."""
+    try:
+        with open(path, encoding="utf-8", newline="") as handle:
+            rows = list(csv.DictReader(handle))
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return []
+
+    def number(text: str | None) -> float:
+        try:
+            return float(text) if text not in (None, "") else math.nan
+        except ValueError:
+            return math.nan
+
+    return [{k: number(row.get(k)) for k in LOG_COLUMNS} for row in rows]
+
+
+def aims_reached(log: list[dict[str, float]]) -> tuple[int, float] | None:
+    """The first epoch whose validation sweep met the knob aims and the comfort aims (both shortfalls 0, what
+    the selection counts as met) and the training time through that epoch [s]; None when no epoch did (or the
+    log holds no sweep: a baseline)."""
+    seconds = 0.0
+    for row in log:
+        seconds += row["seconds"] if math.isfinite(row["seconds"]) else 0.0
+        if row["val_knob_shortfall"] == 0.0 and row["val_comfort_shortfall"] == 0.0:
+            return int(row["epoch"]), seconds
+    return None
+
+
 def resume_problems(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
     """What differs between the saved run's settings and this call's (empty: resumable)."""
     problems = []

@@ -22,9 +22,12 @@ follow the request, :mod:`editfollower.models.idm`) at the same request: per met
 model's spacing MSE to Edit_IDM's of the same metric and split seed, for each request row (the recorded psi, psi
 at the training median, psi from the history), next to the ratio to plain IDM's. Below 1 the model beats it.
 
+The fourth, :func:`training_table`, says what training cost: epochs run, the kept epoch and the minutes, and for
+``Edit_`` models the first epoch whose validation sweep met the knob and comfort aims and the minutes to it.
+
 The input is a list of *records*, flat dicts of one run each (see
 :func:`editfollower.experiments.evaluate.flatten_evaluation`): ``name``, ``conditioned``, ``metric``, ``seed``
-and the figures. :func:`benchmark_tables` builds both tables from them: the benchmark's files and the report
+and the figures. :func:`benchmark_tables` builds the tables from them: the benchmark's files and the report
 render these same :class:`Table` objects.
 
 :class:`TextTable` holds cells already formatted as text (the controllability summary, the report's counts and
@@ -598,14 +601,74 @@ def _equal_request_notes(label: str, cells: Mapping[str, Cell | None], has_edit_
     return [f"{label} does not beat Edit_IDM at the same request: ratio {', '.join(behind)}."] if behind else []
 
 
+#: The training table's columns: record keys (times in minutes, from the records' seconds) and titles.
+TRAINING_COLUMNS: tuple[Column, ...] = (
+    Column("train_epochs_run", "Epochs run"),
+    Column("train_best_epoch", "Kept epoch"),
+    Column("train_aims_epoch", "First epoch meeting the aims (validation)", "lower"),
+    Column("train_aims_minutes", "Minutes to the aims", "lower"),
+    Column("train_minutes", "Training minutes", "lower"),
+)
+
+
+def training_table(records: Sequence[Mapping[str, Any]]) -> Table:
+    """What training cost per model (same blocks as :func:`accuracy_table`): epochs run, the kept epoch and the
+    training minutes, and for Edit_ models the first epoch whose validation sweep met the knob and comfort aims
+    (the records' ``train_aims_epoch``) and the minutes of training through it, means over the seeds whose run
+    met them; a note names the models with a seed that never did."""
+
+    def minutes(record: Mapping[str, Any]) -> dict[str, Any]:
+        per_minute = {
+            f"{k}_minutes": (v / 60 if (v := record.get(f"{k}_seconds")) is not None else None)
+            for k in ("train", "train_aims")
+        }
+        return {**record, **per_minute}
+
+    timed = [minutes(r) for r in records]
+    edit_only = {"train_aims_epoch", "train_aims_minutes"}
+    architectures = _architectures(timed)
+    blocks, notes = [], []
+    rows = [
+        Row(_label(name, False), _cells(runs, TRAINING_COLUMNS, lambda k: None if k in edit_only else k))
+        for name in architectures
+        if (runs := _select(timed, name, None))
+    ]
+    if rows:
+        blocks.append(Block(BASELINE_BLOCK, rows))
+    for metric in _metrics(timed):
+        rows = []
+        for name in architectures:
+            if runs := _select(timed, name, metric):
+                rows.append(Row(_label(name, True), _cells(runs, TRAINING_COLUMNS, lambda k: k)))
+                # records written before the log was read hold no train_aims_epoch key: they say nothing
+                never = sum("train_aims_epoch" in r and r["train_aims_epoch"] is None for r in runs)
+                label = f"{_label(name, True)} ({metric})"
+                if never and never == len(runs):
+                    notes.append(f"{label} never met the aims on validation (0 of {never} runs).")
+                elif never:
+                    notes.append(
+                        f"{label}: {never} of {len(runs)} runs never met the aims on validation; the first-epoch "
+                        "and minutes columns are the mean of the others."
+                    )
+        blocks.append(Block(METRIC_BLOCKS.get(metric, f"{metric}-based Courtesy"), rows))
+    caption = (
+        f"Training, mean ± sd over {_seeds(records)} grouped split seeds: epochs, the kept epoch, the first epoch "
+        "whose validation sweep met the knob and comfort aims and the training minutes through it (a warm-started "
+        "Edit_ run's minutes are its own, after its baseline's)"
+    )
+    return Table(caption, TRAINING_COLUMNS, blocks, notes=notes)
+
+
 def benchmark_tables(records: Sequence[Mapping[str, Any]]) -> dict[str, Table]:
     """The tables of the benchmark from its records, by name, in the order they are shown: ``accuracy``
-    (:func:`accuracy_table`), ``safety`` (:func:`safety_table`) and, when the records hold an Edit_ model and
-    a reference to judge it by, ``equal_requests`` (:func:`equal_request_table`)."""
+    (:func:`accuracy_table`), ``safety`` (:func:`safety_table`), when the records hold an Edit_ model and
+    a reference to judge it by ``equal_requests`` (:func:`equal_request_table`), and ``training``
+    (:func:`training_table`)."""
     tables = {"accuracy": accuracy_table(records), "safety": safety_table(records)}
     equal = equal_request_table(records)
     if equal is not None:
         tables["equal_requests"] = equal
+    tables["training"] = training_table(records)
     return tables
 
 

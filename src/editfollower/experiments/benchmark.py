@@ -13,6 +13,7 @@ Run directory layout (everything needed to rebuild the tables stays in it)::
     OUT/table_accuracy.{md,csv,tex}            the paper's table (editfollower.tables.accuracy_table)
     OUT/table_safety.{md,csv,tex}              safety, leak-free and controllability
     OUT/table_equal_requests.{md,csv,tex}      every Edit_ model against Edit_IDM and IDM at the same request
+    OUT/table_training.{md,csv,tex}            epochs, kept epoch, and epochs and minutes to the aims (from log.csv)
     OUT/benchmark.md                           the tables, the settings and the time it took
 
 Choices:
@@ -67,6 +68,7 @@ from editfollower.experiments.jsonfiles import read_json, write_json
 from editfollower.experiments.recipes import RECIPES, Recipe, recipe_for
 from editfollower.experiments.records import RESULTS_JSON, Results, read_results, write_results
 from editfollower.models import ARCHITECTURE_OPTIONS, MODELS, ModelConfig
+from editfollower.run_dir import aims_reached, read_log
 from editfollower.tables import ARCHITECTURES
 from editfollower.train import TrainConfig, train
 from editfollower.types import Event
@@ -302,7 +304,9 @@ def _differences(saved: dict[str, Any], current: dict[str, Any], conditioned: bo
     return ", ".join(f"{k}={saved[k]}" for k in keys)
 
 
-def _record(evaluation: dict[str, Any], run_id: str) -> dict[str, Any]:
+def _record(evaluation: dict[str, Any], run_id: str, log: list[dict[str, float]]) -> dict[str, Any]:
+    """One run's flat record: its evaluation, its training figures, and from its per-epoch ``log`` the first
+    epoch whose validation sweep met the aims and the training time through it [s] (None where none did)."""
     record = {"run_id": run_id, "seed": evaluation["split_seed"], **flatten_evaluation(evaluation)}
     training = evaluation.get("training", {})
     record.update(
@@ -311,6 +315,9 @@ def _record(evaluation: dict[str, Any], run_id: str) -> dict[str, Any]:
             for k in ("epochs_run", "best_epoch", "seconds", "budget_minutes", "stop_reason")
         }
     )
+    reached = aims_reached(log) if record.get("conditioned") else None
+    record["train_aims_epoch"] = reached[0] if reached else None
+    record["train_aims_seconds"] = reached[1] if reached else None
     record["eval_seconds"] = evaluation.get("eval_seconds")
     return record
 
@@ -320,7 +327,8 @@ def collect_records(out: str | Path) -> list[dict[str, Any]]:
     runs = Path(out) / "runs"
     records = []
     for path in sorted(runs.glob("seed*/*/evaluation.json")):
-        records.append(_record(_read_json(path), f"{path.parent.parent.name}/{path.parent.name}"))
+        run_id = f"{path.parent.parent.name}/{path.parent.name}"
+        records.append(_record(_read_json(path), run_id, read_log(path.parent / "log.csv")))
     return records
 
 

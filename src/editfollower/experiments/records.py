@@ -8,6 +8,7 @@ Layout of a benchmark directory ``OUT`` (the part this module writes and reads):
     OUT/table_accuracy.{md,csv,tex}    the paper's table (editfollower.tables.accuracy_table)
     OUT/table_safety.{md,csv,tex}      safety, leak-free and controllability (editfollower.tables.safety_table)
     OUT/table_equal_requests.{md,csv,tex}  every Edit_ model against Edit_IDM and IDM at the same request
+    OUT/table_training.{md,csv,tex}    epochs, the kept epoch, and the epochs and minutes to meet the aims
     OUT/benchmark.md                   the title, the lines and the tables
 
 Both the files here and the report render the tables of :func:`editfollower.tables.benchmark_tables` from the
