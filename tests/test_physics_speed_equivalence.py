@@ -325,7 +325,8 @@ def test_transformer_training_cache_trains_a_frozen_network_s_knob_branch_and_fr
         torch.testing.assert_close(got[1][key], grad, rtol=1e-10, atol=1e-12, msg=key)
     del got
     gc.collect()
-    assert not [o for o in gc.get_objects() if isinstance(o, fast_transformer.LayerCache)]
+    # type(), not isinstance(): isinstance reads __class__, which warns on torch.distributed's deprecated aliases
+    assert not [o for o in gc.get_objects() if type(o) is fast_transformer.LayerCache]
     caches = _count_made(monkeypatch, fast_transformer.TrainingCache)
     _run(model, windows, "rollout", torch.float64)
     assert len(caches) == model.config.decoder_layers  # the fast path ran
