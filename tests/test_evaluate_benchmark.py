@@ -593,6 +593,22 @@ def test_the_lstm_idm_recipes_reach_only_the_per_step_plain_idm_model_they_were_
     assert recipe_for("lstm", "headway", "history", options={"cah": True}) is not None  # it names no options
 
 
+def test_the_speed_and_acceleration_edit_transformers_train_knob_only_with_a_knob_branch():
+    """Both Transformer knobs of the paper's speed and acceleration metrics train warm and knob-only with a branch
+    of width 32 (docs/results.md, "The knob branch" and "The speed Edit_Transformer with a knob branch"), and the
+    paper's recorded anchor trains them with the shared settings."""
+    shared = dataclasses.replace(TINY, comfort_weight=1.0, jerk_weight=10.0)
+    for spec in benchmark.plan_runs(["transformer"], ["speed", "acceleration"], 1):
+        if not spec.conditioned:
+            continue
+        config, warm, model = benchmark._with_recipe(spec, shared, False, RECIPES, {})
+        assert warm and config.knob_only and model == {"request": "relative", "knob_branch": 32}, spec.run_id
+        assert (config.lr, config.comfort_weight, config.knob_safety_weight) == (0.003, 10.0, 0.1667)
+        assert config.jerk_weight == 10.0 and config.epochs == TINY.epochs  # the shared settings beneath
+        paper = benchmark._with_recipe(spec, dataclasses.replace(shared, anchor="recorded"), False, RECIPES, {})
+        assert paper == (dataclasses.replace(shared, anchor="recorded"), False, {})
+
+
 def test_knob_only_recipes_at_ten_times_the_shared_learning_rate():
     # the speed Edit_LSTM_IDM, the jerk Edit_Transformer and the jerk Edit_IDM (docs/results.md, "Knob-only at a
     # higher learning rate"); the jerk Transformer with the headway one's knob safety, for 12 epochs

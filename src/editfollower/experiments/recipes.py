@@ -19,10 +19,11 @@ knob stayed short), and so does the jerk ``Edit_Transformer``, with the headway 
 ("Knob-only at a higher learning rate"). The jerk ``Edit_LSTM_IDM`` trains cold ("The per-step LSTM_IDM corrects
 the event's parameters"). The acceleration and jerk ``Edit_LSTM`` cost at factor 1 cold and warm, and knob-only
 through their psi columns their knobs stayed short; they train knob-only with a knob branch beside their
-baseline's network ("The knob branch"). The acceleration ``Edit_LSTM_IDM`` cost 1.34x cold, and its knob stayed
-short knob-only through a branch: it trains warm with a branch and every weight learning ("The knob branch with
-the network learning"). The paper's recipe (``anchor="recorded"``) takes no recipe:
-its tables are the paper's. Nor does the main job (``pipeline``), whose own settings (the per-event ACC-model
+baseline's network ("The knob branch"); so do the acceleration and speed ``Edit_Transformer``, which cost 1.29x
+and 1.06x cold ("The speed Edit_Transformer with a knob branch"). The acceleration ``Edit_LSTM_IDM`` cost 1.34x
+cold, and its knob stayed short knob-only through a branch: it trains warm with a branch and every weight learning
+("The knob branch with the network learning"). The paper's recipe (``anchor="recorded"``) takes no recipe: its
+tables are the paper's. Nor does the main job (``pipeline``), whose own settings (the per-event ACC-model
 LSTM_IDM) meet the aims without one.
 """
 
@@ -137,6 +138,9 @@ RECIPES: dict[tuple[str, str | None], Recipe] = {
     # (seed 0), knob-only through its psi columns its knob stayed short (under 0.7); with a knob branch it is its
     # baseline at factor 1, meets the knob aims and collides at no factor (the headway recipe's knob-safety weight)
     ("transformer", "acceleration"): knob_branch(32, lr=0.003, comfort_weight=10.0, knob_safety_weight=0.1667),
+    # cold it cost 1.06x at factor 1 (the network learning: a cost that moves with the weight seed); knob-only
+    # through its psi columns its knob stayed short (0.87); the acceleration recipe's knob branch
+    ("transformer", "speed"): knob_branch(32, lr=0.003, comfort_weight=10.0, knob_safety_weight=0.1667),
     # Edit_IDM, the reference at equal requests: cold it cost 1.26x, 1.63x and 1.10x IDM's at factor 1
     ("idm", "acceleration"): warm(PLAIN_IDM),
     # warm with every weight learning the jerk Edit_IDM still cost 1.19x; its knob fails either way (IDM is not
