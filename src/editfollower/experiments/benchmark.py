@@ -56,7 +56,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
 from editfollower import __version__
 from editfollower.checkpoint import dataset_fingerprint
@@ -238,9 +237,9 @@ def epoch_costs(out: str | Path) -> Callable[[str, bool], float]:
         spec = log_path.parent / "run.json"
         try:
             model = json.loads(spec.read_text())["model_config"]
-            seconds = pd.read_csv(log_path)["seconds"].dropna().astype(float).tolist()
-        except (OSError, KeyError, ValueError, pd.errors.ParserError):
+        except (OSError, KeyError, ValueError):
             continue  # a run being written or foreign files: no measurement
+        seconds = [row["seconds"] for row in read_log(log_path) if math.isfinite(row["seconds"])]
         samples.setdefault((model["name"], bool(model["conditioned"])), []).extend(seconds)
     measured = {kind: float(np.mean(v)) for kind, v in samples.items() if v}
     ratios = [measured[k] / EPOCH_SECONDS[k] for k in measured if k in EPOCH_SECONDS]
