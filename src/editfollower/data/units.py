@@ -1,0 +1,155 @@
+"""The units of work of an extraction: finding them under an input, and running one.
+
+A unit is what a loader's ``discover`` returns (a file, a recording): :func:`plan_units` turns an input, local or
+on object storage, into :class:`UnitTask` entries, and :func:`run_unit` extracts one of them wherever it runs (this
+process, a worker process, a Ray task: both are importable top-level names, so they pickle by reference). Every
+exception of a unit becomes part of its :class:`UnitResult`, so one file never stops the others.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from editfollower.data.common import Criteria
+from editfollower.data.remote import Remote, fetch, is_uri, list_remote
+from editfollower.data.sources import loader_module, non_data_note
+from editfollower.errors import DataError, MissingDependencyError
+from editfollower.types import Event
+
+#: kinds of :class:`Skipped` entries
+DATA_ERROR = "data error"
+INTERNAL_ERROR = "internal error"
+NOT_DATA = "not data"
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """A file that gave no events: which, what kind of problem (:data:`DATA_ERROR`, :data:`INTERNAL_ERROR`,
+    :data:`NOT_DATA`), why, and the exception's type (empty for non-data files)."""
+
+    file: str
+    kind: str
+    reason: str
+    exception: str = ""
+
+    def row(self) -> dict[str, str]:
+        """The entry as a row of the skipped-file table."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class UnitTask:
+    """One unit of work, small and picklable: it travels to worker processes and Ray tasks."""
+
+    source: str
+    index: int
+    key: str  # path relative to the input, with '/': names the unit's part
+    path: str  # local path of the unit; for a remote input, its path relative to ``remote.base``
+    display: str  # what messages and the skipped-file table call the unit
+    remote: Remote | None = None
+    fetch: tuple[str, ...] = ()  # remote: the files to copy, relative to ``remote.base``
+
+
+@dataclass
+class UnitResult:
+    """What one unit gave: events, or why it was skipped, or a problem that stops the whole job."""
+
+    index: int
+    events: list[Event] = field(default_factory=list)
+    skipped: Skipped | None = None
+    fatal: str | None = None
+    trace: str = ""  # the traceback of an internal error, for --strict
+
+
+# ------------------------------------------------------------------------------------------------------ planning
+
+
+def plan_units(source: str, path: str | Path, module: ModuleType) -> tuple[list[UnitTask], list[Skipped]]:
+    """The units to run under ``path`` (local or a URI), and the discovered files set aside as not data.
+
+    Raises:
+        DataError: the loader's ``discover`` found nothing, or a directory holds only non-data files.
+    """
+    if is_uri(path):
+        return _plan_remote(source, str(path), module)
+    root = Path(path)
+    units = module.discover(root)
+    base = root if root.is_dir() else root.parent
+    tasks: list[UnitTask] = []
+    ignored: list[Skipped] = []
+    for unit in units:
+        note = non_data_note(module, unit) if root.is_dir() else None
+        if note:
+            ignored.append(Skipped(str(unit), NOT_DATA, note))
+            continue
+        key = unit.relative_to(base).as_posix() if unit.is_relative_to(base) else unit.name
+        tasks.append(UnitTask(source, len(tasks), key, str(unit), str(unit)))
+    _require_data(tasks, ignored, path)
+    return tasks, ignored
+
+
+def _require_data(tasks: list[UnitTask], ignored: list[Skipped], path: str | Path) -> None:
+    if not tasks and ignored:
+        notes = ", ".join(sorted({s.reason.removeprefix("note: ") for s in ignored}))
+        raise DataError(f"directory holds no data file, only: {notes}", path)
+
+
+def _plan_remote(source: str, uri: str, module: ModuleType) -> tuple[list[UnitTask], list[Skipped]]:
+    """List the input through ``pyarrow.fs``; ``discover`` runs on a local tree of empty stand-in files."""
+    remote, relative, named = list_remote(uri)
+    with tempfile.TemporaryDirectory(prefix="editfollower-listing-") as listing:
+        tree = Path(listing)
+        for name in relative:
+            (tree / name).parent.mkdir(parents=True, exist_ok=True)
+            (tree / name).touch()
+        start = tree / named if named else tree
+        try:
+            units = module.discover(start)
+        except DataError as error:
+            raise DataError(str(error).replace(str(tree), remote.display_root)) from None
+        tasks: list[UnitTask] = []
+        ignored: list[Skipped] = []
+        for unit in units:
+            layout = unit.relative_to(tree).as_posix()
+            display = f"{remote.display_root}/{layout}"
+            if not named and (note := non_data_note(module, unit)):
+                ignored.append(Skipped(display, NOT_DATA, note))
+                continue
+            key = unit.name if named else layout  # as for a local input: relative to the folder named
+            reads = module.unit_files(unit) if hasattr(module, "unit_files") else [unit]
+            present = [f.relative_to(tree).as_posix() for f in reads if f.is_relative_to(tree) and f.is_file()]
+            fetch_names = tuple(dict.fromkeys(present))
+            tasks.append(UnitTask(source, len(tasks), key, layout, display, remote, fetch_names))
+    _require_data(tasks, ignored, uri)
+    return tasks, ignored
+
+
+# ------------------------------------------------------------------------------------------------ running a unit
+
+
+def run_unit(task: UnitTask, criteria: Criteria, options: dict[str, Any]) -> UnitResult:
+    """Extract one unit; every exception becomes part of the result, so one file never stops the others."""
+    try:
+        module = loader_module(task.source)
+        if task.remote is None:
+            return UnitResult(task.index, events=module.load_unit(Path(task.path), criteria, **options))
+        with tempfile.TemporaryDirectory(prefix="editfollower-fetch-") as local:
+            try:
+                fetch(task.remote, task.fetch, Path(local), task.display)
+                events = module.load_unit(Path(local) / task.path, criteria, **options)
+            except Exception as error:  # name the remote file, not the temporary copy
+                error.args = tuple(str(a).replace(local, task.remote.display_root) for a in error.args)
+                raise
+        return UnitResult(task.index, events=events)
+    except MissingDependencyError as error:
+        return UnitResult(task.index, fatal=str(error))
+    except DataError as error:
+        return UnitResult(task.index, skipped=Skipped(task.display, DATA_ERROR, str(error), type(error).__name__))
+    except Exception as error:  # a bug in a loader: listed with its type, the job goes on
+        skipped = Skipped(task.display, INTERNAL_ERROR, f"{task.display}: {error}", type(error).__name__)
+        return UnitResult(task.index, skipped=skipped, trace=traceback.format_exc())
