@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import csv
 import datetime as dt_module
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -308,7 +309,8 @@ def load_unit(
     # One group per (location, period), the scope of vehicle ids; rows are sorted by both.
     new_group = np.concatenate([[True], (loc[1:] != loc[:-1]) | (period[1:] != period[:-1])])
     group = np.cumsum(new_group) - 1
-    group_loc, group_period = loc[new_group], period[new_group]
+    names = location_names if location is not None else None
+    recordings = recording_names(path.stem, names, period_names, loc[new_group], period[new_group])
 
     same_track = (group[1:] == group[:-1]) & (vehicle[1:] == vehicle[:-1])
     step = same_track & (np.diff(frame) == 1)
@@ -318,19 +320,9 @@ def load_unit(
     direction = track_direction(same_track, c["Local_Y"])
     front_to_front = direction * (c["Local_Y"][leader_row] - c["Local_Y"])  # [file units]
     gap = (front_to_front - c["v_Length"][leader_row]) * to_m  # [m]
-    v = c["speed"]  # [m/s]
     ok = found & (gap > criteria.min_gap)  # speeds are >= 0: checked above
     if headway_tolerance is not None:
-        agrees = np.abs(front_to_front - c["Space_Headway"]) * to_m <= headway_tolerance
-        checked = int(found.sum())
-        disagree = int((found & ~agrees).sum())
-        if checked >= 10 and disagree > checked / 2:
-            raise DataError(
-                f"{disagree} of {checked} samples with a leader disagree with Space_Headway by more than "
-                f"{headway_tolerance:g} m: Local_Y is not the front bumper or Space_Headway is not front-to-front "
-                "here; pass headway_tolerance=None to skip the cross-check",
-                path,
-            )
+        agrees = headway_agrees(front_to_front, c["Space_Headway"], found, to_m, headway_tolerance, path)
         if criteria.require_valid:
             ok &= agrees
     keys = [group, vehicle, c["Preceding"]]
@@ -338,40 +330,103 @@ def load_unit(
         keys.append(c["Lane_ID"])
     runs = find_runs(frame, keys, ok, criteria.min_samples(DT))
 
-    stem = path.stem
-    events = []
-    for start, stop in runs:
-        rows = slice(start, stop)
-        lead = leader_row[rows]
-        loc_code, period_code = group_loc[group[start]], group_period[group[start]]
-        recording = "/".join(
-            part
-            for part in (stem, location_names[loc_code] if location is not None else "", period_names[period_code])
-            if part
-        )
-        follower, leader = int(vehicle[start]), int(c["Preceding"][start])
-        events.append(
-            Event(
-                event_id=f"ngsim/{recording}/{follower}-{leader}/{frame[start]}",
-                source="ngsim",
-                recording=recording,
-                follower_id=str(follower),
-                leader_id=str(leader),
-                dt=DT,
-                t0=float(frame[start] * DT),
-                gap=gap[rows],
-                v_follower=v[rows],
-                v_leader=v[lead],
-                a_follower=c["v_Acc"][rows] * to_m,
-                a_leader=c["v_Acc"][lead] * to_m,
-                follower_length=float(c["v_Length"][start] * to_m),
-                leader_length=float(c["v_Length"][lead[0]] * to_m),
-                follower_class=vehicle_class(c["v_Class"][start]),
-                leader_class=vehicle_class(c["v_Class"][lead[0]]),
-            )
-        )
+    rows = SortedRows(c, vehicle, frame, gap, leader_row, to_m)
+    events = [rows.event(start, stop, recordings[group[start]]) for start, stop in runs]
     check_events(path, events)
     return events
+
+
+def recording_names(
+    stem: str,
+    location_names: list[str] | None,
+    period_names: list[str],
+    group_location: np.ndarray,
+    group_period: np.ndarray,
+) -> list[str]:
+    """The recording name of each (location, period) group: ``<stem>[/<Location>][/<period start>]``.
+
+    Args:
+        location_names: the name of each location code, or None when the file has no ``Location`` column.
+        period_names: the label of each period code (``[""]`` for a file of one period).
+        group_location, group_period: (G,) the location and period code of each group.
+    """
+    names = []
+    for loc, period in zip(group_location, group_period, strict=True):
+        location = location_names[loc] if location_names is not None else ""
+        names.append("/".join(part for part in (stem, location, period_names[period]) if part))
+    return names
+
+
+def headway_agrees(
+    front_to_front: np.ndarray, space_headway: np.ndarray, found: np.ndarray, to_m: float, tolerance: float, path: Path
+) -> np.ndarray:
+    """(N,) True where the computed front-to-front distance agrees with ``Space_Headway`` within ``tolerance``.
+
+    Args:
+        front_to_front, space_headway: (N,) distances [file units].
+        found: (N,) True where the row has a leader row at its frame.
+        to_m: metres per file unit; tolerance [m].
+
+    Raises:
+        DataError: most of at least 10 samples with a leader disagree (the columns mean something else here).
+    """
+    agrees = np.abs(front_to_front - space_headway) * to_m <= tolerance
+    checked = int(found.sum())
+    disagree = int((found & ~agrees).sum())
+    if checked >= 10 and disagree > checked / 2:
+        raise DataError(
+            f"{disagree} of {checked} samples with a leader disagree with Space_Headway by more than "
+            f"{tolerance:g} m: Local_Y is not the front bumper or Space_Headway is not front-to-front "
+            "here; pass headway_tolerance=None to skip the cross-check",
+            path,
+        )
+    return agrees
+
+
+@dataclass(frozen=True)
+class SortedRows:
+    """The sorted rows of one file, from which each run becomes an :class:`Event`.
+
+    Attributes:
+        columns: (N,) numeric columns in sorted order, with ``speed`` [m/s].
+        vehicle, frame: (N,) int64 vehicle ids and frames.
+        gap: (N,) bumper-to-bumper gap [m] to the row's leader.
+        leader_row: (N,) the row of each row's leader at the same frame.
+        to_m: metres per file unit.
+    """
+
+    columns: dict[str, np.ndarray]
+    vehicle: np.ndarray
+    frame: np.ndarray
+    gap: np.ndarray
+    leader_row: np.ndarray
+    to_m: float
+
+    def event(self, start: int, stop: int, recording: str) -> Event:
+        """The event of rows ``start:stop`` (one follower behind one leader, consecutive frames)."""
+        c, to_m = self.columns, self.to_m
+        rows = slice(start, stop)
+        lead = self.leader_row[rows]
+        follower, leader = int(self.vehicle[start]), int(c["Preceding"][start])
+        frame0 = self.frame[start]
+        return Event(
+            event_id=f"ngsim/{recording}/{follower}-{leader}/{frame0}",
+            source="ngsim",
+            recording=recording,
+            follower_id=str(follower),
+            leader_id=str(leader),
+            dt=DT,
+            t0=float(frame0 * DT),
+            gap=self.gap[rows],
+            v_follower=c["speed"][rows],
+            v_leader=c["speed"][lead],
+            a_follower=c["v_Acc"][rows] * to_m,
+            a_leader=c["v_Acc"][lead] * to_m,
+            follower_length=float(c["v_Length"][start] * to_m),
+            leader_length=float(c["v_Length"][lead[0]] * to_m),
+            follower_class=vehicle_class(c["v_Class"][start]),
+            leader_class=vehicle_class(c["v_Class"][lead[0]]),
+        )
 
 
 def require_verbatim_repeats(columns: dict[str, np.ndarray], order: np.ndarray, repeat: np.ndarray, path: Path) -> None:
