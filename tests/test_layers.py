@@ -247,6 +247,7 @@ def describe(members: list[str], shown: list[list[Arrow]]) -> str:
 
 @functools.cache
 def package_arrows() -> tuple[Arrow, ...]:
+    """The arrows of src/editfollower, parsed once per session."""
     return tuple(arrows())
 
 

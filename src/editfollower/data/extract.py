@@ -111,14 +111,14 @@ def extract_events(
     """Extract every car-following event of ``source`` under ``path``, skipping the files that cannot be used.
 
     Args:
-        source: a key of :data:`SOURCES`.
+        source: a key of :data:`~editfollower.data.sources.SOURCES`.
         path: a file or a directory of the source's files, local or a URI (``file://``, ``s3://``, ``gs://``).
         criteria: extraction criteria (default: docs/design.md's, "Event").
         workers: processes (``engine="pool"``, default 1) or local Ray CPUs (default: all); one unit each.
         engine: ``"pool"`` (local processes) or ``"ray"`` (Ray tasks; ``RAY_ADDRESS`` names a cluster).
         progress: show a progress bar over the units.
         strict: stop at the first file that cannot be used, with its error.
-        **options: source-specific options (see :func:`loader_options`).
+        **options: source-specific options (see :func:`~editfollower.data.sources.loader_options`).
 
     Returns:
         The events, in the order of their units, then of time, and the skipped files.
