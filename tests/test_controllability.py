@@ -20,7 +20,6 @@ from editfollower.experiments.control_analysis import (
     check_factors,
     density_factors,
     find_checkpoints,
-    idm_equilibrium_gap,
     leader_speed_std,
     pick_case_events,
     sine_windows,
@@ -30,7 +29,13 @@ from editfollower.experiments.control_summary import SUMMARY_COLUMNS, read_contr
 from editfollower.experiments.controllability import CSV_COLUMNS, format_summary, run_controllability
 from editfollower.metrics import Sweep, collision_rate, sweep
 from editfollower.models import ModelConfig, build_model
-from editfollower.physics import IDM_DEFAULTS, IDMParams, Rollout, idm_acceleration
+from editfollower.physics import (
+    IDM_DEFAULTS,
+    IDMParams,
+    Rollout,
+    idm_acceleration,
+    idm_equilibrium_gap,
+)
 from editfollower.plots import gaussian_kde, scott_bandwidth
 from editfollower.windows import Normalization, make_windows
 from tests.helpers import make_event
@@ -201,7 +206,7 @@ def test_sine_windows_start_in_idm_equilibrium():
     w = sine_windows(3, lead, dt=0.1, history_s=4.0)
     assert w.history.shape == (3, 40, 4) and w.leader_speed.shape == (3, 300)
     assert bool(w.mask.all()) and bool(torch.isnan(w.speed).all()) and w.psi == {}
-    gap = idm_equilibrium_gap(20.0)
+    gap = float(idm_equilibrium_gap(20.0))
     assert gap == pytest.approx(34.405, abs=0.001)  # (2 + 20 * 1.5) / sqrt(1 - (20 / 33)^4)
     np.testing.assert_allclose(w.history[0].numpy(), np.tile([gap, 20.0, 20.0, 0.0], (40, 1)), rtol=1e-6)
     params = IDMParams(**{k: torch.tensor(v, dtype=torch.float64) for k, v in IDM_DEFAULTS.items()})

@@ -11,10 +11,13 @@ from editfollower.models.base import ModelConfig
 from editfollower.physics import (
     ACCEL_LIMIT,
     COOLNESS,
+    EQUILIBRIUM_SPEED_RATIO_MAX,
     IDM_BOUNDS,
+    IDM_DEFAULTS,
     IDMParams,
     cah_acceleration,
     idm_acceleration,
+    idm_equilibrium_gap,
     mean_square_jerk,
     rollout,
     spacing_update,
@@ -157,9 +160,24 @@ def test_idm_settles_at_its_equilibrium_gap_behind_a_steady_leader():
     # equilibrium of IDM behind a leader at v: s = (s0 + v T) / sqrt(1 - (v / v0)^delta)
     v = 20.0
     expected = (2 + v * 1.5) / math.sqrt(1 - (v / 30) ** 4)
+    assert float(idm_equilibrium_gap(t(v), params())) == pytest.approx(expected, rel=1e-12)
     out = rollout(IDMPolicy(params()), _history(gap=50.0, v_leader=v, v=v), torch.full((1, 1200), v).double(), 0.1)
     assert out.gap[0, -1].item() == pytest.approx(expected, rel=1e-3)
     assert out.speed[0, -1].item() == pytest.approx(v, rel=1e-4)
+
+
+def test_idm_equilibrium_gap_known_numbers_its_cap_and_its_shape():
+    # the IDM's acceleration is 0 there, behind a leader at the same speed
+    assert float(idm_equilibrium_gap(20.0)) == pytest.approx(34.405, abs=1e-3)  # IDM_DEFAULTS: (2 + 30) / sqrt(...)
+    v = t([0.0, 10.0, 20.0])
+    gap = idm_equilibrium_gap(v, params())
+    assert gap.shape == (3,) and float(gap[0]) == 2.0
+    assert idm_acceleration(gap, v, v, params()).abs().max() < 1e-9
+    # at and beyond the cap on v / v0 the gap stops growing (finite at the desired speed and above)
+    v0 = IDM_DEFAULTS["v0"]
+    capped = (IDM_DEFAULTS["s0"] + v0 * IDM_DEFAULTS["T"]) / math.sqrt(1 - EQUILIBRIUM_SPEED_RATIO_MAX**4)
+    assert float(idm_equilibrium_gap(v0)) == pytest.approx(capped, rel=1e-12)
+    assert float(idm_equilibrium_gap(v0 * EQUILIBRIUM_SPEED_RATIO_MAX)) < capped
 
 
 def test_rollout_gradients_reach_the_parameters_through_every_step():

@@ -83,12 +83,11 @@ import torch
 from editfollower import fastpath
 from editfollower.checkpoint import Checkpoint, load_checkpoint, non_finite_weights
 from editfollower.errors import DataError, EditFollowerError
-from editfollower.losses import ANCHORS
 from editfollower.models import CarFollowingModel, ModelConfig
 from editfollower.physics import ACCEL_LIMIT
 from editfollower.safety import FLOAT_TYPES, SafetyConfig, SafetyFilter
 from editfollower.types import N_STATE_FEATURES, Feature
-from editfollower.windows import HISTORY_S, HORIZON_S, HZ
+from editfollower.windows import ANCHORS, HISTORY_S, HORIZON_S, HZ
 
 #: Largest speed [m/s] an observation may hold: 360 km/h, above any road vehicle (and above the loaders' 75 m/s
 #: plausibility limit of recorded data, so that no simulated or driven state near it is refused).

@@ -19,7 +19,8 @@ KNOB_FIGURES = (*KNOB_AIMS, "time_gap_change_s", "time_gap_monotone")
 # Product aims beyond the knob, judged by the report's verdict (means over seeds of the benchmark records).
 #: An Edit_ model's factor-1 (anchor) spacing MSE at most this times its own baseline's [ratio of m^2 to m^2].
 FACTOR_ONE_COST_MAX = 1.1
-#: RMS jerk at most this times the same architecture's baseline RMS jerk, at every factor of the sweep [ratio].
+#: RMS jerk at most this times the same architecture's baseline RMS jerk, at every factor of the sweep [ratio]
+#: (both pooled alike, :func:`~editfollower.metrics.rms_jerk`).
 COMFORT_JERK_RATIO_MAX = 1.5
 #: RMS jerk at most this [m/s^3]: the ISO 15622 average-jerk bound for ACC (there over 1 s; here the RMS).
 COMFORT_RMS_JERK_MAX = 2.5
@@ -69,22 +70,36 @@ def knob_shortfall(summary: Mapping[str, float], metric: str | None = None) -> f
     return sum(knob_gaps(summary, metric).values())
 
 
+def comfort_excess(rms_jerk: float, reference: float | None = None) -> dict[str, float]:
+    """How far a pooled RMS jerk [m/s^3] (:func:`~editfollower.metrics.rms_jerk`) exceeds each comfort aim, as a
+    fraction of its allowance, 0 within it: ``absolute``, over :data:`COMFORT_RMS_JERK_MAX`; with a ``reference``
+    (a baseline's pooled RMS jerk on the same windows [m/s^3]), ``relative``, over :data:`COMFORT_JERK_RATIO_MAX`
+    times it. NaN where an aim cannot be judged (a jerk, or a reference, that is not finite; a reference <= 0).
+    The one comfort judge: training's :func:`comfort_gap` and the report's verdict both read it."""
+    jerk = float(rms_jerk)
+    finite = math.isfinite(jerk)
+    excess = {"absolute": max(0.0, jerk / COMFORT_RMS_JERK_MAX - 1.0) if finite else math.nan}
+    if reference is not None:
+        base = float(reference)
+        judged = finite and math.isfinite(base) and base > 0
+        excess["relative"] = max(0.0, jerk / (COMFORT_JERK_RATIO_MAX * base) - 1.0) if judged else math.nan
+    return excess
+
+
 def comfort_gap(
     factors: Sequence[float], rms_jerk_per_factor: Sequence[float], reference: float | None = None
 ) -> float:
-    """How far the jerkiest factor of a sweep misses the comfort aims, as a fraction of the allowance: the larger
-    of its excess over :data:`COMFORT_JERK_RATIO_MAX` times ``reference`` and its excess over
-    :data:`COMFORT_RMS_JERK_MAX` (0 within both). ``reference`` is the baseline's pooled RMS jerk on the same
-    windows [m/s^3] where training has one (a warm start); otherwise the sweep's own factor 1 stands in for it,
-    and the relative part is 0 without a finite factor-1 figure. factors, rms_jerk_per_factor: (K,) each,
-    [m/s^3] for the second."""
+    """How far the jerkiest factor of a sweep misses the comfort aims (:func:`comfort_excess`): the larger of its
+    excesses, 0 within both and for what cannot be judged. ``reference`` is the baseline's pooled RMS jerk on the
+    same windows [m/s^3] where training has one (a warm start); otherwise the sweep's own factor 1 stands in for
+    it, and the relative aim is not judged without a finite factor-1 figure. factors, rms_jerk_per_factor: (K,)
+    each, [m/s^3] for the second."""
     jerk = dict(zip((float(f) for f in factors), (float(j) for j in rms_jerk_per_factor), strict=True))
     worst = max((j for j in jerk.values() if math.isfinite(j)), default=math.nan)
     if not math.isfinite(worst):
         return 0.0
     base = jerk.get(1.0, math.nan) if reference is None else float(reference)
-    relative = max(0.0, worst / (COMFORT_JERK_RATIO_MAX * base) - 1.0) if math.isfinite(base) and base > 0 else 0.0
-    return max(relative, worst / COMFORT_RMS_JERK_MAX - 1.0)
+    return max((e for e in comfort_excess(worst, base).values() if math.isfinite(e)), default=0.0)
 
 
 def knob_misses(

@@ -29,7 +29,8 @@ from torch import Tensor
 from editfollower.discourtesy import discourtesy
 from editfollower.knob import COMFORT_JERK_RATIO_MAX
 from editfollower.physics import Rollout, mean_square_jerk
-from editfollower.windows import WindowBatch
+from editfollower.windows import ANCHORS as ANCHORS  # re-exported: the trainer and the CLI read it here
+from editfollower.windows import WindowBatch, request_anchor
 
 SAFE_GAP = 2.0  # [m] gaps below this are penalised (a collision is gap <= 0)
 COMFORT_ACCELERATION = 4.0  # [m/s^2] |acceleration| above this is penalised
@@ -37,8 +38,6 @@ COMFORT_ACCELERATION = 4.0  # [m/s^2] |acceleration| above this is penalised
 #: safety (:func:`knob_safety`): braking should start before the gap is short
 DRAC_MAX = 2.0
 SAFETY_WEIGHT = 1.0
-#: What the psi requests of a window are factors of (see the module docstring).
-ANCHORS: tuple[str, ...] = ("history", "recorded")
 
 
 def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
@@ -123,20 +122,6 @@ class LossTerms:
     def detached(self) -> dict[str, float]:
         """Floats for logs."""
         return {f.name: float(getattr(self, f.name).detach()) for f in fields(self)}
-
-
-def request_anchor(
-    model: torch.nn.Module, batch: WindowBatch, anchor: str, mode: str = "magnitude", smooth: int = 1
-) -> Tensor:
-    """(B,) raw psi that a conditioned model's requests for ``batch`` are factors of: the calibrated history psi
-    (``anchor="history"``, from ``batch.history`` alone) or the recorded horizon psi (``"recorded"``)."""
-    if anchor not in ANCHORS:
-        raise ValueError(f"unknown psi anchor {anchor!r}; choose one of {', '.join(ANCHORS)}")
-    core = model.module if hasattr(model, "module") else model
-    metric = core.config.metric
-    if anchor == "recorded":
-        return batch.psi[metric]
-    return core.normalization.anchor_psi(batch.history, batch.dt, metric, mode=mode, smooth=smooth)
 
 
 def psi_requests(

@@ -2,7 +2,8 @@
 
 Accuracy (the paper's four): spacing MSE [m^2], speed MSE [(m/s)^2], courtesy MSE (raw psi units) and courtesy
 metric correlation (Pearson across events of behaved vs requested psi; computed for baselines too). Safety
-(FollowNet's): collision rate, minimum time-to-collision, time-gap mean and 5th percentile, RMS jerk.
+(FollowNet's): collision rate, minimum time-to-collision, time-gap mean and 5th percentile, RMS jerk (every RMS
+jerk pooled over events alike, :func:`rms_jerk`). The figures' labels are :data:`editfollower.names.FIGURES`.
 Controllability of an ``Edit_`` model: scale each event's psi by factors, generate, and measure how the behaved
 psi follows (per-event Spearman, fraction moving the wrong way, ratio 1.5x / 0.5x, time-gap change), and the
 comfort and safety of its worst factor (largest pooled RMS jerk, largest collision rate).
@@ -26,6 +27,7 @@ from editfollower.windows import WindowBatch
 
 FACTORS: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
 TTC_CAP = 100.0  # [s] a TTC beyond this (or with an opening gap) counts as "no conflict"
+CLOSING_SPEED_MIN = 1e-6  # [m/s] a follower closing in slower than this is not closing in (no TTC)
 
 
 def masked_values(x: Tensor, mask: Tensor) -> np.ndarray:
@@ -74,22 +76,23 @@ def collision_rate(rollout: Rollout, windows: WindowBatch) -> float:
     return float(hit.double().mean())
 
 
-def min_ttc(rollout: Rollout, windows: WindowBatch) -> float:
-    """Smallest time-to-collision ``gap / closing speed`` [s] over all events and steps (capped at 100 s)."""
-    v_leader = windows.leader_speed
-    closing = rollout.speed - v_leader
+def time_to_collision(gap: Tensor, v_follower: Tensor, v_leader: Tensor) -> Tensor:
+    """Time-to-collision ``gap / (v_follower - v_leader)`` [s] of each sample, for gap [m] and speeds [m/s] of one
+    shape: the gap counts from 0 (a negative one as 0), closing speeds of at most :data:`CLOSING_SPEED_MIN` and
+    TTCs beyond :data:`TTC_CAP` give :data:`TTC_CAP` ("no conflict"); a NaN gap gives NaN."""
+    closing = v_follower - v_leader
     ttc = torch.where(
-        closing > 1e-6, rollout.gap.clamp_min(0) / closing.clamp_min(1e-6), torch.full_like(closing, TTC_CAP)
+        closing > CLOSING_SPEED_MIN,
+        gap.clamp_min(0) / closing.clamp_min(CLOSING_SPEED_MIN),
+        torch.full_like(closing, TTC_CAP),
     )
-    ttc = torch.where(windows.mask, ttc.clamp_max(TTC_CAP), torch.full_like(ttc, TTC_CAP))
-    return float(ttc.min())
+    return ttc.clamp_max(TTC_CAP)
 
 
-def rms_jerk(rollout: Rollout, windows: WindowBatch) -> float:
-    """Root mean square of the follower's jerk ``diff(acceleration) / dt`` [m/s^3]."""
-    jerk = torch.diff(rollout.acceleration, dim=1) / windows.dt
-    valid = windows.mask[:, 1:] & windows.mask[:, :-1]
-    return float(np.sqrt(np.mean(masked_values(jerk, valid) ** 2)))
+def min_ttc(rollout: Rollout, windows: WindowBatch) -> float:
+    """Smallest :func:`time_to_collision` [s] over all events and valid steps (capped at :data:`TTC_CAP`)."""
+    ttc = time_to_collision(rollout.gap, rollout.speed, windows.leader_speed)
+    return float(torch.where(windows.mask, ttc, torch.full_like(ttc, TTC_CAP)).min())
 
 
 def run(model: CarFollowingModel, windows: WindowBatch, psi: Tensor | None, batch_size: int = 1024) -> Rollout:
@@ -138,10 +141,17 @@ def window_rms_jerk(rollout: Rollout, windows: WindowBatch) -> np.ndarray:
     return torch.sqrt(mean_square_jerk(rollout.acceleration.double(), windows.mask, windows.dt)).numpy()
 
 
+def rms_jerk(rollout: Rollout, windows: WindowBatch) -> float:
+    """The RMS jerk of a set of rollouts [m/s^3]: each window's (:func:`window_rms_jerk`) pooled over the windows
+    by :func:`pooled_rms`, every event weighing the same. Every RMS jerk figure is pooled so (the evaluation's,
+    each factor of a sweep, :meth:`Sweep.rms_jerk_per_factor`, and a baseline's, :func:`baseline_rms_jerk`), so
+    that the comfort aims (:func:`~editfollower.knob.comfort_excess`) compare like with like."""
+    return float(pooled_rms(window_rms_jerk(rollout, windows)))
+
+
 def baseline_rms_jerk(model: CarFollowingModel, windows: WindowBatch) -> float:
-    """A baseline's pooled RMS jerk on ``windows`` [m/s^3], pooled as a sweep pools each factor's
-    (:meth:`Sweep.rms_jerk_per_factor`), so that an ``Edit_`` model's sweep can be judged against it."""
-    return float(pooled_rms(window_rms_jerk(run(model, windows, None), windows)))
+    """A baseline's :func:`rms_jerk` on ``windows`` [m/s^3], against which an ``Edit_`` model's sweep is judged."""
+    return rms_jerk(run(model, windows, None), windows)
 
 
 @dataclass(frozen=True)
@@ -168,7 +178,7 @@ class Sweep:
     rollouts: tuple[Rollout, ...]
 
     def rms_jerk_per_factor(self) -> np.ndarray:
-        """(K,) pooled RMS jerk of each factor [m/s^3]: the root of the mean over events (NaN left out) of the
+        """(K,) :func:`rms_jerk` of each factor [m/s^3]: the root of the mean over events (NaN left out) of the
         per-event mean square jerk; NaN for a factor without a finite event."""
         return pooled_rms(self.rms_jerk)
 

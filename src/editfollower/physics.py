@@ -3,6 +3,7 @@
 - :func:`spacing_update`: the paper's trapezoid gap update (eq. 2).
 - :func:`idm_acceleration`: the Intelligent Driver Model with guards so that no finite input gives NaN, and
   optionally its constant-acceleration heuristic (the ACC model of Kesting, Treiber and Helbing, 2010).
+- :func:`idm_equilibrium_gap`: the gap at which an IDM follower behind a leader at its own speed holds it.
 - :func:`mean_square_jerk`: the comfort figure of a horizon, for the training loss and the sweep alike.
 - :func:`advance`: one closed-loop step (bounded command, speed >= 0, trapezoid gap); every closed loop uses it.
 - :func:`rollout`: the closed loop that drives every model through the horizon. At each step the policy sees
@@ -82,6 +83,26 @@ class IDMParams:
 
 #: Typical passenger-car IDM parameters (Treiber & Kesting), the starting point of the global IDM fit.
 IDM_DEFAULTS: dict[str, float] = {"v0": 33.0, "T": 1.5, "a": 1.0, "b": 1.5, "delta": 4.0, "s0": 2.0}
+#: [-] the cap on ``v / v0`` in :func:`idm_equilibrium_gap`: at the desired speed the equilibrium gap is infinite.
+EQUILIBRIUM_SPEED_RATIO_MAX = 0.95
+
+
+def idm_equilibrium_gap(v_follower: Tensor | float, p: IDMParams | None = None) -> Tensor:
+    """Gap [m] at which an IDM follower at ``v_follower`` [m/s] behind a leader at the same speed does not
+    accelerate: ``(s0 + v T) / sqrt(1 - min(v / v0, EQUILIBRIUM_SPEED_RATIO_MAX)^delta)``.
+
+    Args:
+        v_follower: (B,) or () speed [m/s]; a float becomes a float64 () tensor.
+        p: the IDM parameters, broadcastable to ``v_follower``; None: :data:`IDM_DEFAULTS` (float64).
+
+    Returns:
+        The gap, of the broadcast shape of ``v_follower`` and ``p``.
+    """
+    v = v_follower if isinstance(v_follower, Tensor) else torch.tensor(float(v_follower), dtype=torch.float64)
+    if p is None:
+        p = IDMParams(**{k: torch.tensor(value, dtype=torch.float64) for k, value in IDM_DEFAULTS.items()})
+    ratio = (v / p.v0).clamp(max=EQUILIBRIUM_SPEED_RATIO_MAX) ** p.delta
+    return (p.s0 + v * p.T) / torch.sqrt(1 - ratio)
 
 
 def idm_acceleration(gap: Tensor, v_follower: Tensor, v_leader: Tensor, p: IDMParams, coolness: float = 0.0) -> Tensor:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from editfollower.physics import IDMParams, advance, idm_acceleration
+from editfollower.physics import IDMParams, advance, idm_acceleration, idm_equilibrium_gap
 from editfollower.types import Event
 
 #: IDM parameters at aggressiveness 0 (calm) and 1 (aggressive); linear in between.
@@ -65,7 +65,7 @@ def idm_population(
     leader = leader_profiles(n_drivers, steps, dt, rng)
     # start every follower at its own equilibrium gap behind the leader's first speed
     v_follower = torch.as_tensor(leader[:, 0])
-    gap = (p.s0 + v_follower * p.T) / torch.sqrt(1 - (v_follower / p.v0).clamp(max=0.95) ** p.delta)
+    gap = idm_equilibrium_gap(v_follower, p)
     gaps, speeds = [gap], [v_follower]
     v_leader = torch.as_tensor(leader)
     for i in range(1, steps):

@@ -1,4 +1,5 @@
-"""The paper's tables from per-run results, as Markdown, CSV and LaTeX, and plain text tables.
+"""The benchmark's tables from per-run results, as :class:`~editfollower.table_format.Table` objects (written as
+Markdown, CSV and LaTeX by :mod:`editfollower.table_format`, whose names are importable from here too).
 
 Layout (the EditFollower paper's Table 2, extended): a block "Baseline Models" (IDM, LSTM, LSTM_IDM,
 Transformer), then one block per psi metric, "Speed-based Courtesy", "Acceleration-based Courtesy",
@@ -30,27 +31,74 @@ The input is a list of *records*, flat dicts of one run each (see
 and the figures. :func:`benchmark_tables` builds the tables from them: the benchmark's files and the report
 render these same :class:`Table` objects.
 
-:class:`TextTable` holds cells already formatted as text (the controllability summary, the report's counts and
-versions), for the Markdown here and the report's HTML.
+Column titles are the evaluation's labels of its figures (:data:`editfollower.names.FIGURES`), model names the
+display names (:func:`editfollower.names.display_name`).
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import math
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-import numpy as np
-
-from editfollower.files import atomic_write
 from editfollower.knob import knob_aims_text, knob_misses, seed_means
+from editfollower.names import ARCHITECTURES, CONTROL_FIGURES, FIGURES, display_name
+from editfollower.table_format import (
+    MISSING,
+    NOT_APPLICABLE,
+    Block,
+    Cell,
+    Column,
+    Row,
+    Table,
+    TextTable,
+    best_rows,
+    cell_text,
+    format_number,
+    latex_escape,
+    text_table_markdown,
+    to_csv,
+    to_latex,
+    to_markdown,
+    write_table,
+)
 
-#: Architecture order of the rows, and their table names.
-ARCHITECTURES: dict[str, str] = {"idm": "IDM", "lstm": "LSTM", "lstm_idm": "LSTM_IDM", "transformer": "Transformer"}
+# the Table type and its formats are table_format's; they are importable from here too, as they always were
+__all__ = [
+    "ACCURACY_COLUMNS",
+    "ARCHITECTURES",
+    "BASELINE_BLOCK",
+    "EQUAL_REQUEST_COLUMNS",
+    "METRIC_BLOCKS",
+    "MISSING",
+    "NOT_APPLICABLE",
+    "REQUEST_ROWS",
+    "SAFETY_COLUMNS",
+    "TRAINING_COLUMNS",
+    "Block",
+    "Cell",
+    "Column",
+    "Row",
+    "Table",
+    "TextTable",
+    "accuracy_table",
+    "benchmark_tables",
+    "best_rows",
+    "cell_text",
+    "equal_request_table",
+    "format_number",
+    "knob_notes",
+    "latex_escape",
+    "leak_notes",
+    "safety_table",
+    "text_table_markdown",
+    "to_csv",
+    "to_latex",
+    "to_markdown",
+    "training_table",
+    "write_table",
+]
+
 BASELINE_BLOCK = "Baseline Models"
 #: psi metric -> block title, in table order (ours, headway, last).
 METRIC_BLOCKS: dict[str, str] = {
@@ -59,113 +107,28 @@ METRIC_BLOCKS: dict[str, str] = {
     "jerk": "Jerk-based Courtesy",
     "headway": "Headway-based Courtesy",
 }
-NOT_APPLICABLE = "/"
-MISSING = "-"
 
-
-@dataclass(frozen=True)
-class Column:
-    """A table column: the record key its values come from, its title, and which way is better.
-
-    ``better`` is ``"lower"``, ``"higher"`` or None (no bold: a time gap is neither better long nor short).
-    """
-
-    key: str
-    title: str
-    better: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.better not in (None, "lower", "higher"):
-            raise ValueError(f"Column.better must be 'lower', 'higher' or None, got {self.better!r}")
-
-
-@dataclass(frozen=True)
-class Cell:
-    """Mean and sample standard deviation (ddof 1; NaN for one value) of the finite values over seeds."""
-
-    mean: float
-    sd: float
-    n: int
-
-    @classmethod
-    def of(cls, values: Iterable[float | None]) -> Cell:
-        """Summary of ``values``; None and NaN (a figure that could not be computed) are left out."""
-        finite = np.array([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
-        if finite.size == 0:
-            return cls(float("nan"), float("nan"), 0)
-        sd = float(finite.std(ddof=1)) if finite.size > 1 else float("nan")
-        return cls(float(finite.mean()), sd, int(finite.size))
-
-
-@dataclass(frozen=True)
-class Row:
-    """One table row: its label and a cell per column key (None: the figure does not apply)."""
-
-    label: str
-    cells: Mapping[str, Cell | None]
-
-
-@dataclass(frozen=True)
-class Block:
-    """A titled group of rows; the best values are marked within a block."""
-
-    title: str
-    rows: Sequence[Row]
-
-
-@dataclass(frozen=True)
-class Table:
-    """Columns, blocks, a caption, and notes printed under the Markdown table."""
-
-    caption: str
-    columns: Sequence[Column]
-    blocks: Sequence[Block]
-    notes: Sequence[str] = field(default_factory=tuple)
-
-
-@dataclass(frozen=True)
-class TextTable:
-    """A table of cells already formatted as text.
-
-    ``align`` holds per column ``"left"``, ``"right"`` or None (the default for a column not listed: the report's
-    HTML right-aligns the cells that are numbers); the rows of ``strong_rows`` (indices into ``rows``) are printed
-    in bold.
-    """
-
-    header: tuple[str, ...]
-    rows: tuple[tuple[str, ...], ...]
-    align: tuple[str | None, ...] = ()
-    strong_rows: frozenset[int] = frozenset()
-
-    def __post_init__(self) -> None:
-        if any(a not in (None, "left", "right") for a in self.align):
-            raise ValueError(f"TextTable.align holds 'left', 'right' or None, got {self.align!r}")
-
-    def alignment(self, column: int) -> str | None:
-        """The alignment of column ``column`` (None where ``align`` does not say)."""
-        return self.align[column] if column < len(self.align) else None
-
-
+#: The paper's four columns, titled as the evaluation labels its figures (:data:`editfollower.names.FIGURES`).
 ACCURACY_COLUMNS: tuple[Column, ...] = (
-    Column("spacing_mse", "Spacing MSE", "lower"),
-    Column("speed_mse", "Speed MSE", "lower"),
-    Column("courtesy_mse", "Courtesy MSE", "lower"),
-    Column("courtesy_correlation", "Courtesy Metric Correlation", "higher"),
+    Column("spacing_mse", FIGURES["spacing_mse"], "lower"),
+    Column("speed_mse", FIGURES["speed_mse"], "lower"),
+    Column("courtesy_mse", FIGURES["courtesy_mse"], "lower"),
+    Column("courtesy_correlation", FIGURES["courtesy_correlation"], "higher"),
 )
 
 SAFETY_COLUMNS: tuple[Column, ...] = (
-    Column("collision_rate", "Collision rate", "lower"),
-    Column("min_ttc_s", "Min TTC [s]", "higher"),
-    Column("time_gap_mean_s", "Time gap [s]"),
-    Column("time_gap_p5_s", "Time gap p5 [s]"),
-    Column("rms_jerk", "RMS jerk [m/s^3]", "lower"),
-    Column("leak_free_spacing_mse", "Leak-free Spacing MSE", "lower"),
-    Column("leak_free_speed_mse", "Leak-free Speed MSE", "lower"),
-    Column("history_spacing_mse", "History-psi Spacing MSE", "lower"),
-    Column("sweep_spearman", "Sweep Spearman", "higher"),
-    Column("wrong_way_fraction", "Wrong-way fraction", "lower"),
-    Column("behaved_ratio", "Behaved psi ratio 1.5x/0.5x", "higher"),
-    Column("time_gap_change_s", "Time-gap change [s]"),
+    Column("collision_rate", FIGURES["collision_rate"], "lower"),
+    Column("min_ttc_s", FIGURES["min_ttc_s"], "higher"),
+    Column("time_gap_mean_s", FIGURES["time_gap_mean_s"]),
+    Column("time_gap_p5_s", FIGURES["time_gap_p5_s"]),
+    Column("rms_jerk", FIGURES["rms_jerk"], "lower"),
+    Column("leak_free_spacing_mse", f"Leak-free {FIGURES['spacing_mse']}", "lower"),
+    Column("leak_free_speed_mse", f"Leak-free {FIGURES['speed_mse']}", "lower"),
+    Column("history_spacing_mse", f"History-psi {FIGURES['spacing_mse']}", "lower"),
+    Column("sweep_spearman", CONTROL_FIGURES["sweep_spearman"], "higher"),
+    Column("wrong_way_fraction", CONTROL_FIGURES["wrong_way_fraction"], "lower"),
+    Column("behaved_ratio", CONTROL_FIGURES["behaved_ratio"], "higher"),
+    Column("time_gap_change_s", CONTROL_FIGURES["time_gap_change_s"]),
 )
 
 
@@ -181,160 +144,6 @@ EQUAL_REQUEST_COLUMNS: tuple[Column, ...] = tuple(
     for ref, title in (("edit_idm", "Edit_IDM"), ("idm", "IDM"))
     for row, words, _ in REQUEST_ROWS
 )
-
-
-def format_number(x: float, digits: int = 3) -> str:
-    """``digits`` significant digits, without exponent for ordinary magnitudes (``12.3``, ``0.0123``, ``1234``)."""
-    if not math.isfinite(x):
-        return MISSING
-    if x != 0 and (abs(x) >= 1e5 or abs(x) < 1e-4):
-        return f"{x:.{digits - 1}e}"
-    if abs(x) >= 10**digits:
-        return f"{x:.0f}"
-    return f"{x:.{digits}g}"
-
-
-def best_rows(table: Table) -> dict[tuple[int, str], set[int]]:
-    """(block index, column key) -> indices of the rows holding that block's best mean of that column.
-
-    Only columns with a ``better`` direction, and only blocks with at least two finite values in the column;
-    tied rows are all best.
-    """
-    best: dict[tuple[int, str], set[int]] = {}
-    for b, block in enumerate(table.blocks):
-        for column in table.columns:
-            if column.better is None:
-                continue
-            values = {
-                r: cell.mean
-                for r, row in enumerate(block.rows)
-                if (cell := row.cells.get(column.key)) is not None and math.isfinite(cell.mean)
-            }
-            if len(values) < 2:
-                continue
-            target = min(values.values()) if column.better == "lower" else max(values.values())
-            best[(b, column.key)] = {r for r, v in values.items() if v == target}
-    return best
-
-
-def cell_text(cell: Cell | None, plus_minus: str) -> str:
-    """A cell as the tables print it: ``mean<plus_minus>sd`` (the sd only over several seeds), ``/`` for a figure
-    that does not apply (None), ``-`` for one that could not be computed."""
-    if cell is None:
-        return NOT_APPLICABLE
-    if cell.n == 0:
-        return MISSING
-    text = format_number(cell.mean)
-    if cell.n > 1 and math.isfinite(cell.sd):
-        text += f"{plus_minus}{format_number(cell.sd, 2)}"
-    return text
-
-
-def to_markdown(table: Table) -> str:
-    """The table as GitHub Markdown: a row per block title (in italics), best values in ``**bold**``."""
-    best = best_rows(table)
-    header = ["Model", *(c.title for c in table.columns)]
-    lines = [f"**{table.caption}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for b, block in enumerate(table.blocks):
-        lines.append(f"| *{block.title}* |" + " |" * len(table.columns))
-        for r, row in enumerate(block.rows):
-            cells = []
-            for column in table.columns:
-                text = cell_text(row.cells.get(column.key), " ± ")
-                cells.append(f"**{text}**" if r in best.get((b, column.key), ()) else text)
-            lines.append("| " + " | ".join([row.label, *cells]) + " |")
-    if table.notes:
-        lines.append("")
-        lines.extend(f"- {note}" for note in table.notes)
-    return "\n".join(lines) + "\n"
-
-
-def text_table_markdown(table: TextTable) -> str:
-    """The table as a GitHub pipe table (``|`` in a cell escaped, bold rows in ``**bold**``), without a final
-    newline."""
-    marks = {None: "---", "left": ":---", "right": "---:"}
-
-    def line(cells: Iterable[str]) -> str:
-        return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
-
-    rows = [[f"**{c}**" if i in table.strong_rows and c else c for c in row] for i, row in enumerate(table.rows)]
-    separator = "|" + "|".join(marks[table.alignment(j)] for j in range(len(table.header))) + "|"
-    return "\n".join([line(table.header), separator, *map(line, rows)])
-
-
-def to_csv(table: Table) -> str:
-    """The table as CSV: ``block, model``, then per column its mean and ``<title> sd``, then ``seeds`` (the
-    most values behind any cell of the row) and ``best`` (the titles of the columns where the row is best in its
-    block, ``;``-separated). Cells that do not apply or could not be computed are empty."""
-    best = best_rows(table)
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    header = ["block", "model"]
-    for column in table.columns:
-        header += [column.title, f"{column.title} sd"]
-    writer.writerow([*header, "seeds", "best"])
-    for b, block in enumerate(table.blocks):
-        for r, row in enumerate(block.rows):
-            values: list[Any] = [block.title, row.label]
-            seeds = 0
-            for column in table.columns:
-                cell = row.cells.get(column.key)
-                if cell is None or cell.n == 0:
-                    values += ["", ""]
-                    continue
-                seeds = max(seeds, cell.n)
-                values += [repr(cell.mean), repr(cell.sd) if math.isfinite(cell.sd) else ""]
-            marks = [c.title for c in table.columns if r in best.get((b, c.key), ())]
-            writer.writerow([*values, seeds, ";".join(marks)])
-    return buffer.getvalue()
-
-
-def latex_escape(text: str) -> str:
-    """``text`` with LaTeX's special characters escaped."""
-    replacements = {
-        "\\": r"\textbackslash{}",
-        "&": r"\&",
-        "%": r"\%",
-        "$": r"\$",
-        "#": r"\#",
-        "_": r"\_",
-        "{": r"\{",
-        "}": r"\}",
-        "~": r"\textasciitilde{}",
-        "^": r"\^{}",
-        "±": r"$\pm$",
-    }
-    return "".join(replacements.get(ch, ch) for ch in text)
-
-
-def to_latex(table: Table, label: str | None = None) -> str:
-    """The table as a LaTeX ``table`` with a booktabs ``tabular`` (needs ``\\usepackage{booktabs}``): a
-    ``\\multicolumn`` italic row per block, best values in ``\\textbf``, ``$\\pm$`` between mean and sd."""
-    best = best_rows(table)
-    n = len(table.columns) + 1
-    lines = [
-        r"\begin{table}[t]",
-        r"\centering",
-        rf"\caption{{{latex_escape(table.caption)}}}",
-    ]
-    if label:
-        lines.append(rf"\label{{{label}}}")
-    lines += [
-        r"\begin{tabular}{l" + "c" * len(table.columns) + "}",
-        r"\toprule",
-        " & ".join(["Model", *(latex_escape(c.title) for c in table.columns)]) + r" \\",
-    ]
-    for b, block in enumerate(table.blocks):
-        lines.append(r"\midrule")
-        lines.append(rf"\multicolumn{{{n}}}{{l}}{{\textit{{{latex_escape(block.title)}}}}} \\")
-        for r, row in enumerate(block.rows):
-            cells = []
-            for column in table.columns:
-                text = cell_text(row.cells.get(column.key), " $\\pm$ ")
-                cells.append(rf"\textbf{{{text}}}" if r in best.get((b, column.key), ()) else text)
-            lines.append(" & ".join([latex_escape(row.label), *cells]) + r" \\")
-    lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
-    return "\n".join(lines) + "\n"
 
 
 # --- the paper's two tables from run records -------------------------------------------------------------------
@@ -368,11 +177,6 @@ def _metrics(records: Sequence[Mapping[str, Any]]) -> list[str]:
     return [m for m in METRIC_BLOCKS if m in present] + sorted(present - set(METRIC_BLOCKS))
 
 
-def _label(name: str, conditioned: bool) -> str:
-    base = ARCHITECTURES.get(name, name)
-    return f"Edit_{base}" if conditioned else base
-
-
 def _seeds(records: Sequence[Mapping[str, Any]]) -> int:
     return len({r["seed"] for r in records})
 
@@ -391,7 +195,7 @@ def accuracy_table(records: Sequence[Mapping[str, Any]], baseline_references: bo
         runs = _select(records, name, None)
         if runs:
             source = lambda k: k if k in ("spacing_mse", "speed_mse") else None  # noqa: E731
-            baseline_rows.append(Row(_label(name, False), _cells(runs, columns, source)))
+            baseline_rows.append(Row(display_name(name, False), _cells(runs, columns, source)))
     if baseline_rows:
         blocks.append(Block(BASELINE_BLOCK, baseline_rows))
     for metric in _metrics(records):
@@ -399,13 +203,13 @@ def accuracy_table(records: Sequence[Mapping[str, Any]], baseline_references: bo
         for name in architectures:
             runs = _select(records, name, metric)
             if runs:
-                rows.append(Row(_label(name, True), _cells(runs, columns, lambda k: k)))
+                rows.append(Row(display_name(name, True), _cells(runs, columns, lambda k: k)))
         if baseline_references:
             for name in architectures:
                 runs = _select(records, name, None)
                 if runs:
                     source = lambda k, m=metric: f"{k}_{m}" if k.startswith("courtesy") else None  # noqa: E731
-                    rows.append(Row(f"{_label(name, False)} (baseline)", _cells(runs, columns, source)))
+                    rows.append(Row(f"{display_name(name, False)} (baseline)", _cells(runs, columns, source)))
         blocks.append(Block(METRIC_BLOCKS.get(metric, f"{metric}-based Courtesy"), rows))
     seeds = _seeds(records)
     caption = (
@@ -432,7 +236,7 @@ def safety_table(records: Sequence[Mapping[str, Any]]) -> Table:
         return key.replace("leak_free_", "median_") if key.startswith("leak_free_") else key
 
     rows = [
-        Row(_label(name, False), _cells(runs, columns, baseline_source))
+        Row(display_name(name, False), _cells(runs, columns, baseline_source))
         for name in architectures
         if (runs := _select(records, name, None))
     ]
@@ -440,7 +244,7 @@ def safety_table(records: Sequence[Mapping[str, Any]]) -> Table:
         blocks.append(Block(BASELINE_BLOCK, rows))
     for metric in _metrics(records):
         rows = [
-            Row(_label(name, True), _cells(runs, columns, edit_source))
+            Row(display_name(name, True), _cells(runs, columns, edit_source))
             for name in architectures
             if (runs := _select(records, name, metric))
         ]
@@ -467,7 +271,7 @@ def knob_notes(records: Sequence[Mapping[str, Any]]) -> list[str]:
             runs = _select(records, name, metric)
             if not runs:
                 continue
-            label = f"{_label(name, True)} ({metric})"
+            label = f"{display_name(name, True)} ({metric})"
             misses = _knob_misses(runs, metric)
             if not misses:
                 met.append(label)
@@ -503,14 +307,14 @@ def leak_notes(records: Sequence[Mapping[str, Any]]) -> list[str]:
         base_runs = _select(records, name, None)
         base = mean(base_runs, "spacing_mse") if base_runs else float("nan")
         if name != "idm" and base_runs and math.isfinite(idm) and math.isfinite(base) and base >= idm:
-            notes.append(f"{_label(name, False)} does not beat IDM on spacing MSE ({base:.3g} vs {idm:.3g} m^2).")
+            notes.append(f"{display_name(name, False)} does not beat IDM on spacing MSE ({base:.3g} vs {idm:.3g} m^2).")
         for metric in _metrics(records):
             runs = _select(records, name, metric)
             if not runs:
                 continue
             recorded, leak_free = mean(runs, "spacing_mse"), mean(runs, "median_spacing_mse")
             history = mean(runs, "history_spacing_mse")
-            label = f"{_label(name, True)} ({metric})"
+            label = f"{display_name(name, True)} ({metric})"
             figures = (
                 f"spacing MSE {recorded:.3g} with the recorded psi, {leak_free:.3g} with psi at the median"
                 + (f", {history:.3g} with psi from the history" if math.isfinite(history) else "")
@@ -577,9 +381,9 @@ def equal_request_table(records: Sequence[Mapping[str, Any]]) -> Table | None:
                 continue
             reference = None if name == "idm" else edit_idm
             cells = _equal_request_cells(runs, reference, idm)
-            rows.append(Row(_label(name, True), cells))
+            rows.append(Row(display_name(name, True), cells))
             if reference is not None:
-                notes += _equal_request_notes(f"{_label(name, True)} ({metric})", cells, bool(edit_idm))
+                notes += _equal_request_notes(f"{display_name(name, True)} ({metric})", cells, bool(edit_idm))
         blocks.append(Block(METRIC_BLOCKS.get(metric, f"{metric}-based Courtesy"), rows))
     caption = (
         "Spacing MSE at equal requests: each Edit_ model's over Edit_IDM's (same metric, request and split seed) "
@@ -629,7 +433,7 @@ def training_table(records: Sequence[Mapping[str, Any]]) -> Table:
     architectures = _architectures(timed)
     blocks, notes = [], []
     rows = [
-        Row(_label(name, False), _cells(runs, TRAINING_COLUMNS, lambda k: None if k in edit_only else k))
+        Row(display_name(name, False), _cells(runs, TRAINING_COLUMNS, lambda k: None if k in edit_only else k))
         for name in architectures
         if (runs := _select(timed, name, None))
     ]
@@ -639,10 +443,10 @@ def training_table(records: Sequence[Mapping[str, Any]]) -> Table:
         rows = []
         for name in architectures:
             if runs := _select(timed, name, metric):
-                rows.append(Row(_label(name, True), _cells(runs, TRAINING_COLUMNS, lambda k: k)))
+                rows.append(Row(display_name(name, True), _cells(runs, TRAINING_COLUMNS, lambda k: k)))
                 # records written before the log was read hold no train_aims_epoch key: they say nothing
                 never = sum("train_aims_epoch" in r and r["train_aims_epoch"] is None for r in runs)
-                label = f"{_label(name, True)} ({metric})"
+                label = f"{display_name(name, True)} ({metric})"
                 if never and never == len(runs):
                     notes.append(f"{label} never met the aims on validation (0 of {never} runs).")
                 elif never:
@@ -670,13 +474,3 @@ def benchmark_tables(records: Sequence[Mapping[str, Any]]) -> dict[str, Table]:
         tables["equal_requests"] = equal
     tables["training"] = training_table(records)
     return tables
-
-
-def write_table(table: Table, stem: str | Path) -> dict[str, Path]:
-    """Write ``stem.md``, ``stem.csv`` and ``stem.tex`` atomically; returns the paths by format."""
-    stem = Path(stem)
-    out = {}
-    for fmt, text in (("md", to_markdown(table)), ("csv", to_csv(table)), ("tex", to_latex(table, stem.name))):
-        path = stem.with_name(f"{stem.name}.{fmt}")
-        out[fmt] = atomic_write(path, lambda tmp, text=text: tmp.write_text(text), f".{fmt}")
-    return out

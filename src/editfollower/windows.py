@@ -24,6 +24,9 @@ HZ = 10.0  # [1/s] default model rate
 HISTORY_S = 4.0  # [s]
 HORIZON_S = 11.0  # [s]
 ARRAYS = ("gap", "v_follower", "v_leader", "a_follower", "a_leader")
+#: What the psi requests of a window are factors of: the calibrated psi of its own history (leak-free) or the
+#: recorded psi of its horizon (the paper's recipe); see :func:`request_anchor`.
+ANCHORS: tuple[str, ...] = ("history", "recorded")
 
 
 def resample(event: Event, hz: float = HZ) -> Event:
@@ -378,3 +381,18 @@ def _log_stats(psi: torch.Tensor) -> tuple[float, float]:
         return float("nan"), float("nan")
     log = psi.log()
     return float(log.mean()), float(log.std().clamp_min(1e-6))
+
+
+def request_anchor(
+    model: torch.nn.Module, batch: WindowBatch, anchor: str, mode: str = "magnitude", smooth: int = 1
+) -> torch.Tensor:
+    """(B,) raw psi that a conditioned model's requests for ``batch`` are factors of: the calibrated history psi
+    (``anchor="history"``, from ``batch.history`` alone, :meth:`Normalization.anchor_psi`) or the recorded horizon
+    psi (``"recorded"``). ``model``: a conditioned model (or a DistributedDataParallel around one)."""
+    if anchor not in ANCHORS:
+        raise ValueError(f"unknown psi anchor {anchor!r}; choose one of {', '.join(ANCHORS)}")
+    core = model.module if hasattr(model, "module") else model
+    metric = core.config.metric
+    if anchor == "recorded":
+        return batch.psi[metric]
+    return core.normalization.anchor_psi(batch.history, batch.dt, metric, mode=mode, smooth=smooth)

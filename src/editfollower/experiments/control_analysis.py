@@ -5,7 +5,7 @@ draws its figures).
 For every evaluation event of the chosen split (each event's first window: recorded history, then a horizon
 generated in closed loop, windows as :func:`~editfollower.experiments.evaluate.evaluate_checkpoint` makes them
 from the checkpoint's training config) the psi the model was trained to take as factor 1 (its training anchor,
-:func:`~editfollower.losses.request_anchor`: the calibrated history psi, or the recorded psi for the paper's
+:func:`~editfollower.windows.request_anchor`: the calibrated history psi, or the recorded psi for the paper's
 recipe) is multiplied by each factor (default 0.5, 0.75, 1, 1.25, 1.5) and the model drives the horizon again
 (:func:`editfollower.metrics.sweep`). Measured per event and factor:
 behaved psi (the model's own metric on the generated horizon), mean time gap, gap, speed and RMS jerk.
@@ -44,11 +44,10 @@ from editfollower.definitions import MIN_SPEED_FOR_TIME_GAP, time_gap
 from editfollower.errors import DataError, EditFollowerError
 from editfollower.experiments.control_summary import SUMMARY_COLUMNS
 from editfollower.experiments.evaluate import evaluation_windows, training_anchor
-from editfollower.losses import request_anchor
 from editfollower.metrics import FACTORS, Sweep, behaved, run, sweep
-from editfollower.physics import IDM_DEFAULTS, Rollout
+from editfollower.physics import Rollout, idm_equilibrium_gap
 from editfollower.types import Event
-from editfollower.windows import HISTORY_S, HZ, WindowBatch
+from editfollower.windows import HISTORY_S, HZ, WindowBatch, request_anchor
 
 CASE_RULE = (
     "Case events chosen by rule, not by hand: (a) the event whose leader speed varies most in its horizon "
@@ -271,13 +270,6 @@ def pick_case_events(leader_speed: np.ndarray, mask: np.ndarray) -> list[tuple[i
     return picks
 
 
-def idm_equilibrium_gap(speed: float, params: dict[str, float] = IDM_DEFAULTS) -> float:
-    """Gap [m] at which an IDM follower at ``speed`` [m/s] behind a leader at the same speed does not accelerate:
-    ``(s0 + v T) / sqrt(1 - (v / v0)^delta)`` (34.4 m at 20 m/s with :data:`IDM_DEFAULTS`)."""
-    ratio = min(speed / params["v0"], 0.95) ** params["delta"]
-    return (params["s0"] + speed * params["T"]) / math.sqrt(1.0 - ratio)
-
-
 def sine_windows(
     n: int = 1,
     lead: SineLead = SineLead(),
@@ -290,16 +282,17 @@ def sine_windows(
     """``n`` identical windows of a leader whose speed follows a sine, ready for :func:`editfollower.metrics.run`.
 
     History (``history_s``): leader and follower steady at ``lead.mean_speed`` with ``gap_m`` between them
-    (default :func:`idm_equilibrium_gap`), ``dv = 0``. Horizon (``lead.duration_s``): leader speed at
-    ``t = dt, 2 dt, ...`` is ``mean + amplitude sin(2 pi t / period)`` [m/s]. There is no recorded follower: the
-    ``speed`` and ``gap`` targets are NaN and ``psi`` is empty; every horizon sample is valid.
+    (default :func:`~editfollower.physics.idm_equilibrium_gap` with :data:`~editfollower.physics.IDM_DEFAULTS`),
+    ``dv = 0``. Horizon (``lead.duration_s``): leader speed at ``t = dt, 2 dt, ...`` is ``mean + amplitude sin(2 pi
+    t / period)`` [m/s]. There is no recorded follower: the ``speed`` and ``gap`` targets are NaN and ``psi`` is
+    empty; every horizon sample is valid.
 
     Returns:
         A WindowBatch with history (n, H, 4), leader_speed (n, F), mask all True.
     """
     history = round(history_s / dt)
     horizon = round(lead.duration_s / dt)
-    gap = idm_equilibrium_gap(lead.mean_speed) if gap_m is None else float(gap_m)
+    gap = float(idm_equilibrium_gap(lead.mean_speed)) if gap_m is None else float(gap_m)
     state = torch.tensor([gap, lead.mean_speed, lead.mean_speed, 0.0], dtype=dtype)  # Feature order
     t = torch.arange(1, horizon + 1, dtype=torch.float64) * dt
     leader = lead.mean_speed + lead.amplitude * torch.sin(2 * math.pi * t / lead.period_s)

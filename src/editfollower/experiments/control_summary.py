@@ -15,7 +15,7 @@ from typing import Any
 
 from editfollower.errors import DataError
 from editfollower.experiments.jsonfiles import read_json
-from editfollower.tables import TextTable, text_table_markdown
+from editfollower.table_format import TextTable, text_table_markdown
 
 #: Per-model numbers of ``summary.csv`` / ``summary.md``, with their labels.
 SUMMARY_COLUMNS: dict[str, str] = {

@@ -49,37 +49,12 @@ from editfollower.discourtesy import METRICS, history_psi
 from editfollower.errors import DataError, EditFollowerError
 from editfollower.losses import request_anchor
 from editfollower.metrics import FACTORS, accuracy_and_safety, behaved, courtesy_mse, run, sweep
+from editfollower.names import CONTROL_FIGURES, FIGURES
 from editfollower.stats import pearson
 from editfollower.types import Event
 from editfollower.windows import HISTORY_S, HORIZON_S, HZ, WindowBatch, make_windows
 
 EVAL_SPLITS: tuple[str, ...] = (*SPLITS, "all")
-
-#: Figures of one set of rollouts, in print order, with their labels.
-FIGURES: dict[str, str] = {
-    "spacing_mse": "Spacing MSE [m^2]",
-    "speed_mse": "Speed MSE [(m/s)^2]",
-    "courtesy_mse": "Courtesy MSE [psi^2]",
-    "courtesy_correlation": "Courtesy Metric Correlation",
-    "collision_rate": "Collision rate",
-    "min_ttc_s": "Min TTC [s]",
-    "time_gap_mean_s": "Time gap mean [s]",
-    "time_gap_p5_s": "Time gap 5th pct [s]",
-    "rms_jerk": "RMS jerk [m/s^3]",
-}
-
-#: Controllability figures of an Edit_ model, with their labels.
-CONTROL_FIGURES: dict[str, str] = {
-    "sweep_spearman": "Sweep Spearman",
-    "wrong_way_fraction": "Wrong-way fraction",
-    "flat_fraction": "Flat fraction",
-    "behaved_ratio": "Behaved psi ratio 1.5x/0.5x",
-    "time_gap_change_s": "Time-gap change 0.5x->1.5x [s]",
-    "time_gap_monotone": "Time gap monotone",
-    "requested_behaved_correlation": "Requested/behaved correlation",
-    "sweep_rms_jerk_max": "Max RMS jerk over the sweep [m/s^3]",
-    "sweep_collision_rate_max": "Max collision rate over the sweep",
-}
 
 
 def select_split(events: Sequence[Event], split: str, seed: int) -> list[Event]:

@@ -76,10 +76,7 @@ from editfollower.experiments.report_render import (
 )
 from editfollower.experiments.verdict import verdict
 from editfollower.files import atomic_write
-from editfollower.tables import (
-    TextTable,
-    text_table_markdown,
-)
+from editfollower.table_format import TextTable, text_table_markdown
 
 __all__ = ["ReportResult", "build_report", "current_versions", "figure_caption"]
 

@@ -22,16 +22,14 @@ from editfollower.knob import (
     COMFORT_RMS_JERK_MAX,
     FACTOR_ONE_COST_MAX,
     KNOB_AIMS,
+    comfort_excess,
     knob_aims_text,
     knob_misses,
     seed_means,
 )
-from editfollower.tables import (
-    ARCHITECTURES,
-    METRIC_BLOCKS,
-    Cell,
-    format_number,
-)
+from editfollower.names import ARCHITECTURES, display_name
+from editfollower.table_format import Cell, format_number
+from editfollower.tables import METRIC_BLOCKS
 
 __all__ = ["verdict"]
 
@@ -52,8 +50,9 @@ class _Model:
 
     @property
     def label(self) -> str:
-        base = ARCHITECTURES.get(self.name, self.name)
-        return base if self.metric is None else f"Edit_{base} ({self.metric})"
+        """``LSTM`` or ``Edit_LSTM (headway)``."""
+        name = display_name(self.name, self.metric is not None)
+        return name if self.metric is None else f"{name} ({self.metric})"
 
     def cell(self, key: str) -> Cell:
         """Mean and sd over seeds of ``key`` (None and NaN left out)."""
@@ -133,91 +132,27 @@ def verdict(records: Sequence[Mapping[str, Any]], run_dir: Path | None = None) -
 
     Every figure is the mean over seeds of the records (:func:`~editfollower.experiments.evaluate.
     flatten_evaluation`), a ratio is one of two such means. A knob is judged by
-    :func:`~editfollower.knob.knob_misses` alone, the rest against the product aims of :mod:`editfollower.knob`.
-    A figure that is not in the records reads ``n/a``. ``run_dir``: where the checkpoint is looked for (its path
-    is given relative to it). Returns (heading, lines) pairs.
+    :func:`~editfollower.knob.knob_misses` alone, comfort by :func:`~editfollower.knob.comfort_excess`, the rest
+    against the product aims of :mod:`editfollower.knob`. A figure that is not in the records reads ``n/a``.
+    ``run_dir``: where the checkpoint is looked for (its path is given relative to it). Returns (heading, lines)
+    pairs.
     """
     baselines, edits = _models(records)
     baseline = {m.name: m for m in baselines}
-    edit_idm = {m.metric: m for m in edits if m.name == "idm"}
-    idm = baseline.get("idm")
-    idm_mse = idm.mean("spacing_mse") if idm else math.nan
-
-    knob_lines, working = [], []
-    for m in edits:
-        summary = seed_means(m.runs)
-        misses = knob_misses(summary, m.metric, _q)
-        if not misses:
-            working.append(m)
-            knob_lines.append(f"{m.label}: works")
-        elif not any(math.isfinite(summary[k]) for k in KNOB_AIMS):
-            knob_lines.append(f"{m.label}: n/a (no sweep figures in the results), not shown to work")
-        else:
-            knob_lines.append(f"{m.label}: misses {'; '.join(misses)}")
-    knobs = [f"{len(working)} of {len(edits)} knobs work (aims: {knob_aims_text()})", *knob_lines]
-
-    def against_idm(mse: float) -> str:
-        return f", {_times(_ratio(mse, idm_mse), 'IDM')}" if math.isfinite(mse) else ""
-
-    accuracy = [f"IDM: {_mean_sd(idm.cell('spacing_mse'), ' m^2') if idm else 'n/a'}"]
-    for m in baselines:
-        if m.name != "idm":
-            accuracy.append(f"{m.label}: {_mean_sd(m.cell('spacing_mse'), ' m^2')}{against_idm(m.mean('spacing_mse'))}")
-    for m in edits:
-        anchor = m.cell("anchor_spacing_mse")
-        accuracy.append(f"{m.label} at factor 1: {_mean_sd(anchor, ' m^2')}{against_idm(anchor.mean)}")
-
+    knobs, working = _knob_lines(edits)
     cost: list[str] = []
-    comfort: list[str] = []
+    comfort = [_baseline_comfort_line(m) for m in baselines]
     missed_aims: dict[str, list[str]] = {}
-    collision_aim = f"aim {COLLISION_RATE_MAX:g}"
-    for m in baselines:
-        jerk, hit = m.mean("rms_jerk"), m.mean("collision_rate")
-        comfort.append(
-            f"{m.label}: jerk {_judge(_at_most(jerk, COMFORT_RMS_JERK_MAX))} (RMS {_q(jerk, ' m/s^3')}; "
-            f"aim <= {COMFORT_RMS_JERK_MAX:g} m/s^3); collisions {_judge(_at_most(hit, COLLISION_RATE_MAX))} "
-            f"(rate {_q(hit)}; {collision_aim})"
-        )
+    edit_idm = {m.metric: m for m in edits if m.name == "idm"}
     for m in edits:
         own = baseline.get(m.name)
-        own_label = ARCHITECTURES.get(m.name, m.name)
-        anchor = m.mean("anchor_spacing_mse")
-        ratio = _ratio(anchor, own.mean("spacing_mse") if own else math.nan)
-        cost_ok = _judge(_at_most(ratio, FACTOR_ONE_COST_MAX))
-        line = (
-            f"{m.label}: cost {cost_ok} (factor-1 spacing MSE {_times(ratio, own_label)}; "
-            f"aim <= {FACTOR_ONE_COST_MAX:g}x)"
-        )
-        if m.name != "idm":
-            reference = edit_idm.get(m.metric)
-            ref = reference.mean("anchor_spacing_mse") if reference else math.nan
-            if reference is None:
-                line += f"; no Edit_IDM ({m.metric}) to compare with"
-            elif math.isfinite(anchor) and math.isfinite(ref):
-                beats = "beats" if anchor < ref else "does not beat"
-                line += f"; {beats} Edit_IDM ({m.metric}) at factor 1 ({_q(anchor)} vs {_q(ref)} m^2)"
-            else:
-                line += f"; against Edit_IDM ({m.metric}) at factor 1: n/a"
+        line, cost_ok = _cost_line(m, own, edit_idm.get(m.metric))
         cost.append(line)
-
-        jerk = m.mean("sweep_rms_jerk_max")
-        jerk_ratio = _ratio(jerk, own.mean("rms_jerk") if own else math.nan)
-        comfort_ok = _judge(_at_most(jerk_ratio, COMFORT_JERK_RATIO_MAX), _at_most(jerk, COMFORT_RMS_JERK_MAX))
-        hit, sweep_hit = m.mean("collision_rate"), m.mean("sweep_collision_rate_max")
-        safe = _judge(_at_most(hit, COLLISION_RATE_MAX), _at_most(sweep_hit, COLLISION_RATE_MAX))
-        comfort.append(
-            f"{m.label}: jerk {comfort_ok} (max RMS over the sweep {_q(jerk, ' m/s^3')}, "
-            f"{_times(jerk_ratio, own_label)}; "
-            f"aims <= {COMFORT_JERK_RATIO_MAX:g}x, <= {COMFORT_RMS_JERK_MAX:g} m/s^3); "
-            f"collisions {safe} (rate {_q(hit)} at the recorded psi, {_q(sweep_hit)} at the worst factor; "
-            f"{collision_aim})"
-        )
-        missed_aims[m.label] = [
-            f"{aim} {judged}"
-            for aim, judged in (("cost", cost_ok), ("jerk", comfort_ok), ("collisions", safe))
-            if judged != "met"
-        ]
-
+        line, comfort_ok, safe = _edit_comfort_line(m, own)
+        comfort.append(line)
+        judged = (("cost", cost_ok), ("jerk", comfort_ok), ("collisions", safe))
+        missed_aims[m.label] = [f"{aim} {verdict}" for aim, verdict in judged if verdict != "met"]
+    accuracy = _accuracy_lines(baseline.get("idm"), baselines, edits)
     return [
         ("Which knobs work", knobs),
         ("Accuracy against IDM (spacing MSE, mean ± sd over seeds)", accuracy),
@@ -225,6 +160,94 @@ def verdict(records: Sequence[Mapping[str, Any]], run_dir: Path | None = None) -
         ("Comfort and safety", comfort),
         ("Which checkpoint to hand to the ACC", _checkpoint_lines(working, missed_aims, run_dir)),
     ]
+
+
+def _knob_lines(edits: Sequence[_Model]) -> tuple[list[str], list[_Model]]:
+    """The lines on which knobs work (a count, then one per Edit_ model) and the models whose knob works."""
+    lines, working = [], []
+    for m in edits:
+        summary = seed_means(m.runs)
+        misses = knob_misses(summary, m.metric, _q)
+        if not misses:
+            working.append(m)
+            lines.append(f"{m.label}: works")
+        elif not any(math.isfinite(summary[k]) for k in KNOB_AIMS):
+            lines.append(f"{m.label}: n/a (no sweep figures in the results), not shown to work")
+        else:
+            lines.append(f"{m.label}: misses {'; '.join(misses)}")
+    return [f"{len(working)} of {len(edits)} knobs work (aims: {knob_aims_text()})", *lines], working
+
+
+def _accuracy_lines(idm: _Model | None, baselines: Sequence[_Model], edits: Sequence[_Model]) -> list[str]:
+    """Each model's spacing MSE (mean ± sd over seeds; an Edit_ model's at factor 1) and its ratio to IDM's."""
+    idm_mse = idm.mean("spacing_mse") if idm else math.nan
+
+    def against_idm(mse: float) -> str:
+        return f", {_times(_ratio(mse, idm_mse), 'IDM')}" if math.isfinite(mse) else ""
+
+    lines = [f"IDM: {_mean_sd(idm.cell('spacing_mse'), ' m^2') if idm else 'n/a'}"]
+    for m in baselines:
+        if m.name != "idm":
+            lines.append(f"{m.label}: {_mean_sd(m.cell('spacing_mse'), ' m^2')}{against_idm(m.mean('spacing_mse'))}")
+    for m in edits:
+        anchor = m.cell("anchor_spacing_mse")
+        lines.append(f"{m.label} at factor 1: {_mean_sd(anchor, ' m^2')}{against_idm(anchor.mean)}")
+    return lines
+
+
+def _cost_line(m: _Model, own: _Model | None, edit_idm: _Model | None) -> tuple[str, str]:
+    """What one Edit_ model's knob costs at factor 1 against its own baseline and how it does against Edit_IDM of
+    its metric, and the judgement of the cost aim (``met``, ``missed`` or ``n/a``)."""
+    anchor = m.mean("anchor_spacing_mse")
+    ratio = _ratio(anchor, own.mean("spacing_mse") if own else math.nan)
+    cost_ok = _judge(_at_most(ratio, FACTOR_ONE_COST_MAX))
+    line = (
+        f"{m.label}: cost {cost_ok} (factor-1 spacing MSE {_times(ratio, display_name(m.name, False))}; "
+        f"aim <= {FACTOR_ONE_COST_MAX:g}x)"
+    )
+    if m.name != "idm":
+        ref = edit_idm.mean("anchor_spacing_mse") if edit_idm else math.nan
+        if edit_idm is None:
+            line += f"; no Edit_IDM ({m.metric}) to compare with"
+        elif math.isfinite(anchor) and math.isfinite(ref):
+            beats = "beats" if anchor < ref else "does not beat"
+            line += f"; {beats} Edit_IDM ({m.metric}) at factor 1 ({_q(anchor)} vs {_q(ref)} m^2)"
+        else:
+            line += f"; against Edit_IDM ({m.metric}) at factor 1: n/a"
+    return line, cost_ok
+
+
+def _comfort_judged(excess: Mapping[str, float]) -> str:
+    """:func:`_judge` of the comfort aims from :func:`~editfollower.knob.comfort_excess` (NaN: not judged)."""
+    return _judge(*(None if math.isnan(e) else e == 0 for e in excess.values()))
+
+
+def _baseline_comfort_line(m: _Model) -> str:
+    """A baseline's RMS jerk against the absolute comfort aim and its collision rate against its aim."""
+    jerk, hit = m.mean("rms_jerk"), m.mean("collision_rate")
+    return (
+        f"{m.label}: jerk {_comfort_judged(comfort_excess(jerk))} (RMS {_q(jerk, ' m/s^3')}; "
+        f"aim <= {COMFORT_RMS_JERK_MAX:g} m/s^3); collisions {_judge(_at_most(hit, COLLISION_RATE_MAX))} "
+        f"(rate {_q(hit)}; aim {COLLISION_RATE_MAX:g})"
+    )
+
+
+def _edit_comfort_line(m: _Model, own: _Model | None) -> tuple[str, str, str]:
+    """An Edit_ model's worst-factor RMS jerk against both comfort aims (the relative one against its own
+    baseline's RMS jerk, pooled alike) and its collision rates, with the judgements (jerk, collisions)."""
+    jerk = m.mean("sweep_rms_jerk_max")
+    reference = own.mean("rms_jerk") if own else math.nan
+    comfort_ok = _comfort_judged(comfort_excess(jerk, reference))
+    hit, sweep_hit = m.mean("collision_rate"), m.mean("sweep_collision_rate_max")
+    safe = _judge(_at_most(hit, COLLISION_RATE_MAX), _at_most(sweep_hit, COLLISION_RATE_MAX))
+    line = (
+        f"{m.label}: jerk {comfort_ok} (max RMS over the sweep {_q(jerk, ' m/s^3')}, "
+        f"{_times(_ratio(jerk, reference), display_name(m.name, False))}; "
+        f"aims <= {COMFORT_JERK_RATIO_MAX:g}x, <= {COMFORT_RMS_JERK_MAX:g} m/s^3); "
+        f"collisions {safe} (rate {_q(hit)} at the recorded psi, {_q(sweep_hit)} at the worst factor; "
+        f"aim {COLLISION_RATE_MAX:g})"
+    )
+    return line, comfort_ok, safe
 
 
 def _checkpoint_lines(

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from editfollower.discourtesy import METRICS
+from editfollower.names import display_name
 from editfollower.physics import ACCEL_LIMIT, COOLNESS, Rollout, rollout
 from editfollower.types import N_STATE_FEATURES
 from editfollower.windows import Normalization
@@ -127,9 +128,8 @@ class ModelConfig:
     @property
     def display_name(self) -> str:
         """The table name: ``IDM``, ``LSTM``, ``LSTM_IDM``, ``Transformer`` (the paper's), ``Edit_`` before it for
-        the conditioned variant (``Edit_IDM``, ``Edit_LSTM_IDM``...)."""
-        base = {"lstm": "LSTM", "lstm_idm": "LSTM_IDM", "transformer": "Transformer", "idm": "IDM"}[self.name]
-        return f"Edit_{base}" if self.conditioned else base
+        the conditioned variant (``Edit_IDM``, ``Edit_LSTM_IDM``...): :func:`editfollower.names.display_name`."""
+        return display_name(self.name, self.conditioned)
 
     @property
     def coolness(self) -> float:

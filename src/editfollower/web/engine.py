@@ -21,8 +21,8 @@ Choices where the task left room:
   (for the headway metric a time gap [s], psi = 1 / time gap) in the same range (anything outside, zero or
   negative included, is refused with a message). Runs are simulated at factors of the training median
   (:func:`~editfollower.sim.simulate.simulate`'s request), factor x style / median, and keyed by the style factor.
-- Minimum time-to-collision counts closing speeds above 1e-6 m/s and is capped at :data:`TTC_CAP_S` (100 s:
-  "no conflict"), as :mod:`editfollower.metrics` does. Time gaps are :func:`editfollower.definitions.time_gap`,
+- Minimum time-to-collision is :func:`editfollower.metrics.time_to_collision`'s, capped at :data:`TTC_CAP_S`
+  (100 s: "no conflict"). Time gaps are :func:`editfollower.definitions.time_gap`,
   as everywhere in the project: only samples faster than
   :data:`~editfollower.definitions.MIN_SPEED_FOR_TIME_GAP` count.
 """
@@ -39,13 +39,14 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import torch
 
 from editfollower.checkpoint import load_checkpoint
 from editfollower.definitions import time_gap
 from editfollower.discourtesy import UNITS
 from editfollower.errors import EditFollowerError
 from editfollower.follower import Follower, ObservationError
-from editfollower.metrics import TTC_CAP
+from editfollower.metrics import TTC_CAP, time_to_collision
 from editfollower.reference import reference_models, resolve
 from editfollower.safety import SafetyConfig
 from editfollower.sim.profiles import LeadProfile, from_event, make_profile
@@ -273,15 +274,14 @@ def traces_of(result: SimResult) -> list[Trace]:
 
 
 def min_ttc(trace: Trace) -> float:
-    """Smallest time-to-collision gap / (v_follower - v_leader) [s] over closing steps, capped at 100 s; 0 after a
-    crash."""
+    """Smallest :func:`~editfollower.metrics.time_to_collision` [s] of a run (capped at :data:`TTC_CAP_S`); 0 after
+    a crash."""
     if trace.collided.any():
         return 0.0
-    closing = trace.speed - trace.lead_speed
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ttc = np.where(closing > 1e-6, np.maximum(trace.gap, 0.0) / np.maximum(closing, 1e-6), TTC_CAP_S)
+    as_tensor = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
+    ttc = time_to_collision(as_tensor(trace.gap), as_tensor(trace.speed), as_tensor(trace.lead_speed)).numpy()
     ttc = ttc[np.isfinite(ttc)]
-    return float(min(ttc.min(), TTC_CAP_S)) if ttc.size else TTC_CAP_S
+    return float(ttc.min()) if ttc.size else TTC_CAP_S
 
 
 def trace_summary(trace: Trace) -> dict[str, Any]:
