@@ -200,7 +200,8 @@ def test_accuracy_table_layout_and_bold_best_on_known_numbers():
     assert best[(1, "courtesy_mse")] == {0, 1}  # a tie: both bold
     markdown = to_markdown(table)
     lines = markdown.splitlines()
-    assert "| Model | Spacing MSE | Speed MSE | Courtesy MSE | Courtesy Metric Correlation |" in lines
+    header = "| Model | Spacing MSE [m^2] | Speed MSE [(m/s)^2] | Courtesy MSE [psi^2] | Courtesy Metric Correlation |"
+    assert header in lines
     blocks = [i for i, line in enumerate(lines) if line.startswith("| *")]
     assert [lines[i].split("*")[1] for i in blocks] == ["Baseline Models", "Headway-based Courtesy"]
     assert "| IDM | 11 ± 1.4 | 1.1 ± 0.14 | / | / |" in lines
@@ -218,8 +219,9 @@ def test_accuracy_table_layout_and_bold_best_on_known_numbers():
         "IDM (baseline)",
         "LSTM (baseline)",
     ]
-    assert float(rows[0]["Spacing MSE"]) == 11.0 and float(rows[0]["Spacing MSE sd"]) == pytest.approx(math.sqrt(2))
-    assert rows[1]["best"] == "Spacing MSE;Speed MSE" and rows[0]["best"] == "" and rows[0]["Courtesy MSE"] == ""
+    spacing, speed, courtesy = "Spacing MSE [m^2]", "Speed MSE [(m/s)^2]", "Courtesy MSE [psi^2]"
+    assert float(rows[0][spacing]) == 11.0 and float(rows[0][f"{spacing} sd"]) == pytest.approx(math.sqrt(2))
+    assert rows[1]["best"] == f"{spacing};{speed}" and rows[0]["best"] == "" and rows[0][courtesy] == ""
     assert rows[5]["best"] == "Courtesy Metric Correlation" and rows[5]["seeds"] == "2"
     latex = to_latex(table)
     assert r"\multicolumn{5}{l}{\textit{Baseline Models}} \\" in latex

@@ -289,7 +289,7 @@ def test_full_report(full_run: Path, tmp_path: Path) -> None:
     assert "<h3>Benchmark: 3 runs, 2 grouped split seeds, 6 events</h3>" in text
     assert "<p>editfollower 0.1.0; data fingerprint abc; models idm, lstm<br>\nShared training config: " in text
     assert text.count("Accuracy on the test split") == 1 and text.count("Safety, leak-free") == 1
-    assert '<th scope="col">Spacing MSE</th>' in text
+    assert '<th scope="col">Spacing MSE [m^2]</th>' in text
     assert '<td class="num"><strong>40.6 ± 3.1</strong></td>' in text
     assert "Edit_LSTM (speed) gains only through the leak" in text and "The knob works" in text
     # Controllability: the summary table and the five figures in their fixed order, with captions.
@@ -486,7 +486,7 @@ def test_report_in_headless_chromium(full_run: Path, tmp_path: Path) -> None:
 
         # labels counts, accuracy, safety, equal requests, training, controllability, start/finish, versions, steps
         assert len(driver.find_elements(By.TAG_NAME, "table")) == 9
-        assert driver.find_elements(By.XPATH, "//th[normalize-space()='Spacing MSE']")
+        assert driver.find_elements(By.XPATH, "//th[normalize-space()='Spacing MSE [m^2]']")
         assert driver.find_elements(By.XPATH, "//td/strong[normalize-space()='40.6 ± 3.1']")
         assert driver.find_element(By.CSS_SELECTOR, "#controllability h2").text == "Controllability"
 

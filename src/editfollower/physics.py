@@ -5,7 +5,8 @@
   optionally its constant-acceleration heuristic (the ACC model of Kesting, Treiber and Helbing, 2010).
 - :func:`idm_equilibrium_gap`: the gap at which an IDM follower behind a leader at its own speed holds it.
 - :func:`mean_square_jerk`: the comfort figure of a horizon, for the training loss and the sweep alike.
-- :func:`advance`: one closed-loop step (bounded command, speed >= 0, trapezoid gap); every closed loop uses it.
+- :func:`advance`: one closed-loop step (bounded command, speed >= 0, trapezoid gap); every closed loop uses it
+  (:func:`next_speed` is its speed half, for a simulator that needs a simulated leader's next speed first).
 - :func:`rollout`: the closed loop that drives every model through the horizon. At each step the policy sees
   the simulated gap and speed of its own follower (never the recorded follower) and the recorded leader, and
   returns an acceleration; gradients flow through the whole loop. A model's registered fast path
@@ -210,9 +211,16 @@ def advance(
         (command after the :data:`ACCEL_LIMIT` bound [m/s^2], v_follower at t + dt [m/s], gap at t + dt [m]),
         each (B,). Every closed loop (rollouts, the simulator, the reference tests) steps with this function.
     """
-    command = command.clamp(-ACCEL_LIMIT, ACCEL_LIMIT)
-    v_next = (v_follower + dt * command).clamp_min(0.0)
+    command, v_next = next_speed(v_follower, command, dt)
     return command, v_next, spacing_update(gap, v_leader - v_follower, v_leader_next - v_next, dt)
+
+
+def next_speed(v_follower: Tensor, command: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+    """The speed half of :func:`advance`: (command after the :data:`ACCEL_LIMIT` bound [m/s^2], v_follower at
+    t + dt, never below 0 [m/s]), each (B,) from (B,) speeds [m/s] and commands [m/s^2]. For a closed loop whose
+    leader is itself simulated (a platoon), whose speed at t + dt :func:`advance` needs first."""
+    command = command.clamp(-ACCEL_LIMIT, ACCEL_LIMIT)
+    return command, (v_follower + dt * command).clamp_min(0.0)
 
 
 def rollout(policy: Policy, history: Tensor, leader_speed: Tensor, dt: float, psi: Tensor | None = None) -> Rollout:

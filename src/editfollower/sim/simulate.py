@@ -1,8 +1,10 @@
 """Batched closed-loop simulation: many followers (each its own discourtesy) behind a lead profile, or platoons.
 
 Every vehicle is driven by one :class:`~editfollower.follower.Follower` (batched: N vehicles in one model call)
-and moved by the project's physics (:func:`~editfollower.physics.advance` for the bounded command and the
-speed, :func:`~editfollower.physics.spacing_update` for the trapezoid gap), the same definitions training uses.
+and moved by the project's physics, :func:`~editfollower.physics.advance` (the bounded command, the speed and the
+trapezoid gap), the step training's closed loop takes; in a platoon, :func:`~editfollower.physics.next_speed`
+first gives each vehicle's leader its speed at the next step. Only a wreck (below) leaves advance: it stops within
+one step, so its gap is the same trapezoid (:func:`~editfollower.physics.spacing_update`) to speed 0.
 
 - **Layout**: G groups (one per psi factor) of P vehicles. P = 1: independent followers, each behind its own
   copy of the lead profile. P > 1: platoons, vehicle p of a group follows vehicle p - 1, the first follows the
@@ -49,11 +51,13 @@ from tqdm.auto import tqdm
 from editfollower.definitions import time_gap
 from editfollower.errors import EditFollowerError
 from editfollower.follower import MAX_GAP, MAX_SPEED, Follower, ObservationError
-from editfollower.physics import IDM_DEFAULTS, advance, spacing_update
+from editfollower.physics import IDM_DEFAULTS, advance, next_speed, spacing_update
 from editfollower.safety import CONSTRAINTS, SafetyConfig
 from editfollower.sim.profiles import LeadProfile, constant
 
-WARMUP_S = 60.0  # [s] default warm-up behind a steady leader
+#: [s] the warm-up behind a steady leader before a recorded run: the simulator's default, its verb's and the
+#: tuning page's (long enough for slow models to settle; the warm-up drift reports what is left).
+WARMUP_S = 60.0
 DRIFT_WINDOW_S = 5.0  # [s] the end of the warm-up over which the gap drift is measured
 #: Most vehicles per group (psi factor) in a platoon: every vehicle waits on the one ahead, so a longer line
 #: mostly simulates its own start-up wave.
@@ -218,14 +222,7 @@ def simulate(
     bar = tqdm(total=total, desc=f"simulate {n} vehicles", unit="step", disable=quiet, leave=False)
     with bar:
         if p > 1 and warmup_steps:
-            # a platoon settles slowly from a guess: first each group's equilibrium gap with a single follower
-            follower.reset()
-            if per_vehicle is not None:
-                follower.set_discourtesy(factor=per_vehicle)
-            single = _State(gap=start_gap.copy(), speed=np.full(g, v0), crashed=np.zeros(g, dtype=bool))
-            steady = constant(profile.dt, speed=v0, duration_s=warmup_s)
-            _run(follower, steady, single, g, 1, steps=warmup_steps, record=None, bar=bar)
-            start_gap = np.where(single.crashed, start_gap, single.gap)
+            start_gap = _settled_gaps(follower, per_vehicle, start_gap, v0, profile.dt, warmup_steps, bar)
         follower.reset()
         if per_vehicle is not None:
             follower.set_discourtesy(factor=np.repeat(per_vehicle, p))
@@ -234,12 +231,7 @@ def simulate(
         state = _State(gap=np.repeat(start_gap, p), speed=np.full(n, v0), crashed=np.zeros(n, dtype=bool))
         drift = np.full(n, np.nan)
         if warmup_steps:
-            steady = constant(profile.dt, speed=v0, duration_s=(warmup_steps + 1) * profile.dt)
-            back = min(warmup_steps, round(DRIFT_WINDOW_S / profile.dt))
-            gaps = _run(follower, steady, state, g, p, steps=warmup_steps, record=None, gap_history=back, bar=bar)
-            drift = state.gap - gaps
-            if follower.filter is not None:
-                follower.filter.reset_counts()
+            drift = _warm_up(follower, state, g, p, v0, profile.dt, warmup_steps, bar)
         record = _Record.empty(profile.n_steps, n)
         _run(follower, profile, state, g, p, steps=profile.n_steps, record=record, bar=bar)
     return SimResult(
@@ -262,6 +254,41 @@ def simulate(
         interventions=follower.interventions or {name: np.zeros(n, dtype=np.int64) for name in CONSTRAINTS},
         warmup_drift=drift,
     )
+
+
+def _settled_gaps(
+    follower: Follower,
+    factors: np.ndarray | None,
+    start_gap: np.ndarray,
+    v0: float,
+    dt: float,
+    steps: int,
+    bar: Any,
+) -> np.ndarray:
+    """(G,) each group's gap [m] after ``steps`` steps of one follower per group behind a leader steady at ``v0``
+    [m/s] from ``start_gap`` (a crashed one keeps its start): a platoon settles slowly from a guess, since each
+    vehicle passes its transient on to the next, so it starts from these."""
+    g = len(start_gap)
+    follower.reset()
+    if factors is not None:
+        follower.set_discourtesy(factor=factors)
+    single = _State(gap=start_gap.copy(), speed=np.full(g, v0), crashed=np.zeros(g, dtype=bool))
+    steady = constant(dt, speed=v0, duration_s=steps * dt)
+    _run(follower, steady, single, g, 1, steps=steps, record=None, bar=bar)
+    return np.where(single.crashed, start_gap, single.gap)
+
+
+def _warm_up(
+    follower: Follower, state: _State, groups: int, size: int, v0: float, dt: float, steps: int, bar: Any
+) -> np.ndarray:
+    """Drive ``state`` ``steps`` steps behind a leader steady at ``v0`` [m/s], then zero the filter's counts;
+    returns the (N,) gap drift over the last :data:`DRIFT_WINDOW_S` [m]."""
+    steady = constant(dt, speed=v0, duration_s=(steps + 1) * dt)
+    back = min(steps, round(DRIFT_WINDOW_S / dt))
+    gaps = _run(follower, steady, state, groups, size, steps=steps, record=None, gap_history=back, bar=bar)
+    if follower.filter is not None:
+        follower.filter.reset_counts()
+    return state.gap - gaps
 
 
 @dataclass
@@ -334,17 +361,22 @@ def _run(
         except ObservationError as error:  # a vehicle beyond MAX_SPEED: the state is no longer plausible
             raise ObservationError(f"simulation step {k} ({k * dt:g} s of {profile.name}): {error}") from None
         command = np.asarray(command, dtype=np.float64).reshape(-1)
-        v_leader = torch.from_numpy(v_leader_np)
-        # advance's gap is not used: a platoon vehicle's leader at t_(k+1) is the vehicle ahead's next speed, and a
-        # wreck's next speed is 0, both known only after this step's speeds; the gap is then integrated below
-        # with the trapezoid advance uses
-        command_t, v_next, _ = advance(gap, v_follower, v_leader, v_leader, torch.from_numpy(command), dt)
-        if crashed.any():
-            v_next[torch.from_numpy(crashed)] = 0.0  # a crashed vehicle stops where it is
+        v_leader, command_in = torch.from_numpy(v_leader_np), torch.from_numpy(command)
+        wrecked = torch.from_numpy(crashed) if crashed.any() else None
+        # a platoon vehicle's leader at t_(k+1) is the vehicle ahead at its next speed (0 for a wreck, which stops
+        # where it is): those speeds first, then every vehicle's step
+        if size > 1:
+            _, v_ahead = next_speed(v_follower, command_in, dt)
+            if wrecked is not None:
+                v_ahead[wrecked] = 0.0
+            leaders[:, 1:] = v_ahead.numpy().reshape(groups, size)[:, :-1]
         leaders[:, 0] = lead_profile[k + 1]
-        leaders[:, 1:] = v_next.numpy().reshape(groups, size)[:, :-1]
         v_leader_next = torch.from_numpy(leaders.reshape(-1).copy())
-        gap_next = spacing_update(gap, v_leader - v_follower, v_leader_next - v_next, dt)
+        command_t, v_next, gap_next = advance(gap, v_follower, v_leader, v_leader_next, command_in, dt)
+        if wrecked is not None:  # a wreck stops within the step, harder than any bounded command
+            v_next[wrecked] = 0.0
+            wreck_gap = spacing_update(gap, v_leader - v_follower, v_leader_next - v_next, dt)  # the same trapezoid
+            gap_next = torch.where(wrecked, wreck_gap, gap_next)
         if record is not None:
             record.gap[k] = np.where(wreck, np.nan, gap_np)  # a wreck's gap to a leader driving on means nothing
             record.speed[k], record.lead[k] = v_np, v_leader_np

@@ -9,9 +9,9 @@ typed into the box that falls between slider positions is simulated on its own a
 
 Choices where the task left room:
 
-- Runs are short: synthetic scenarios last :data:`DURATION_S` (60 s at the model's rate), recorded events are cut
-  to their first 60 s, and each run starts after a warm-up of :data:`WARMUP_S` (30 s) behind a steady leader
-  (shorter than the library's 60 s default, which settles slow models better, so that the page answers sooner).
+- Runs are short: synthetic scenarios last :data:`DURATION_S` (60 s at the model's rate) and recorded events are
+  cut to their first 60 s; each run starts after the simulator's warm-up behind a steady leader
+  (:data:`editfollower.sim.simulate.WARMUP_S`), so that the page shows what ``editfollower simulate`` gives.
 - **The driver's style** (:meth:`Explorer.style`), what the slider's factors multiply: for a recorded event and a
   model trained with ``anchor="history"``, :attr:`~editfollower.follower.Follower.style_psi` of the event's first
   ``history_s`` seconds of recorded driving (:func:`event_history`, handed to ``Follower.reset`` as the driver's
@@ -50,10 +50,9 @@ from editfollower.metrics import TTC_CAP, time_to_collision
 from editfollower.reference import reference_models, resolve
 from editfollower.safety import SafetyConfig
 from editfollower.sim.profiles import LeadProfile, from_event, make_profile
-from editfollower.sim.simulate import SimResult, simulate
+from editfollower.sim.simulate import WARMUP_S, SimResult, simulate
 from editfollower.types import Event
 
-WARMUP_S = 30.0  # [s] warm-up behind a steady leader before each run
 DURATION_S = 60.0  # [s] longest run shown (synthetic scenarios; recorded events are cut to it)
 TTC_CAP_S = TTC_CAP  # [s] a larger TTC, or an opening gap, counts as no conflict
 FACTOR_STEP = 0.05  # slider step (factor of the training median)
