@@ -54,11 +54,12 @@ model's command; from a safe state behind a leader braking within ``leader_max_b
 Hostile input: the command is finite and within the filter's limits (``+-ACCEL_LIMIT`` with the filter off) for
 every observation :meth:`Follower.step` accepts.
 
-- **Observations** are checked before they reach the model, its rolling history or the filter: NaN, infinite,
-  negative and physically implausible values (a speed above :data:`MAX_SPEED`, a gap above :data:`MAX_GAP`)
-  raise :class:`ObservationError` (a ``ValueError`` and an :class:`~editfollower.errors.EditFollowerError`)
-  naming the vehicle and the value. A refused step leaves no trace: the next one gives the command it would have
-  given without it. (No leader in range: pass the sensor's range as the gap and ``v_leader = v_follower``.)
+- **Observations** are checked before they reach the model, its rolling history or the filter
+  (:mod:`editfollower.observations`): NaN, infinite, negative and physically implausible values (a speed above
+  :data:`MAX_SPEED`, a gap above :data:`MAX_GAP`) raise :class:`ObservationError` (a ``ValueError`` and an
+  :class:`~editfollower.errors.EditFollowerError`) naming the vehicle and the value. A refused step leaves no
+  trace: the next one gives the command it would have given without it. (No leader in range: pass the sensor's
+  range as the gap and ``v_leader = v_follower``.)
 - **A model fault** (a NaN or infinite command, as a non-finite recurrent state gives) is braked (the filter's
   step 0, counted as ``non_finite``) and the model re-begun, the whole batch, from its rolling history at the
   next step.
@@ -73,7 +74,6 @@ every observation :meth:`Follower.step` accepts.
 from __future__ import annotations
 
 import math
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -82,95 +82,42 @@ import torch
 
 from editfollower import fastpath
 from editfollower.checkpoint import Checkpoint, load_checkpoint, non_finite_weights
-from editfollower.errors import DataError, EditFollowerError
+from editfollower.errors import EditFollowerError
 from editfollower.models import CarFollowingModel, ModelConfig
+from editfollower.observations import (
+    LIMITS,
+    MAX_GAP,
+    MAX_SPEED,
+    ObservationError,
+    as_vector,
+    check_values,
+    checked_history,
+    renamed_speeds,
+)
 from editfollower.physics import ACCEL_LIMIT
 from editfollower.safety import FLOAT_TYPES, SafetyConfig, SafetyFilter
 from editfollower.types import N_STATE_FEATURES, Feature
 from editfollower.windows import ANCHORS, HISTORY_S, HORIZON_S, HZ
 
-#: Largest speed [m/s] an observation may hold: 360 km/h, above any road vehicle (and above the loaders' 75 m/s
-#: plausibility limit of recorded data, so that no simulated or driven state near it is refused).
-MAX_SPEED = 100.0
-#: Largest gap [m] an observation may hold: past any sensor's range and any car-following interaction.
-MAX_GAP = 1e4
+# MAX_SPEED, MAX_GAP and ObservationError are the observations module's, importable from here as they always were
+__all__ = [
+    "FACTOR_RANGE",
+    "LINEAR_PSI_SPREAD",
+    "MAX_GAP",
+    "MAX_SPEED",
+    "Follower",
+    "ObservationError",
+    "SafetyConfig",
+    "default_refresh_s",
+    "refresh_steps",
+]
+
 #: Discourtesy requests a log-scale model accepts, as multiples of the training median psi: two decades either
 #: side (the training requests are recorded psi x 0.5 ... 1.5; the page's slider spans 0.05 ... 3).
 FACTOR_RANGE = (0.01, 100.0)
 #: A linear-scale model accepts psi within this many training standard deviations of the training median.
 LINEAR_PSI_SPREAD = 20.0
 _DEFAULT_SAFETY = SafetyConfig()  # the filter on, with its default numbers (frozen: one instance serves all)
-_LIMITS = {"gap": (MAX_GAP, "m"), "v_follower": (MAX_SPEED, "m/s"), "v_leader": (MAX_SPEED, "m/s")}
-
-
-class ObservationError(DataError):
-    """An observation the controller cannot act on: NaN, infinite, negative, above :data:`MAX_SPEED` or
-    :data:`MAX_GAP`, not a number, or of the wrong shape."""
-
-
-def _as_vector(name: str, value: Any) -> np.ndarray:
-    """A scalar or (N,) array as a float64 (N,) or () array; refuses other shapes and what is not a number."""
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError, OverflowError):  # text, objects, an int beyond the float64 range
-        raise ObservationError(f"{name} must be a number or an array of numbers, got {value!r:.80}") from None
-    if array.ndim > 1:
-        raise ObservationError(f"{name} must be a scalar or an array of shape (N,), got shape {array.shape}")
-    return array
-
-
-def _check_values(name: str, array: np.ndarray, limit: float, unit: str) -> None:
-    """Refuse NaN, infinite, negative values and values above ``limit`` [unit], naming the first offending
-    vehicle (the (N,) or (N, H) ``array`` holds the observations of quantity ``name``)."""
-    bad = ~np.isfinite(array) | (array < 0) | (array > limit)
-    if bad.any():
-        flat = int(np.flatnonzero(bad.reshape(-1))[0])
-        i, value = flat // (array.shape[1] if array.ndim == 2 else 1), float(array.reshape(-1)[flat])
-        if math.isfinite(value) and value > limit:
-            raise ObservationError(
-                f"{name} of vehicle {i} is {value:g} {unit}, above the {limit:g} {unit} the follower accepts "
-                "(physically implausible: a unit error or a corrupt value)"
-            )
-        what = "NaN" if math.isnan(value) else "infinite" if math.isinf(value) else "negative"
-        raise ObservationError(f"{name} of vehicle {i} is {what} ({value}); the follower needs finite values >= 0")
-
-
-def _checked_history(history: Any, h: int) -> np.ndarray:
-    """A recorded history (H', 4) or (N, H', 4) as (N, H, 4) float64 (see :meth:`Follower.reset`), its values
-    checked as :meth:`Follower.step` checks observations."""
-    try:
-        array = np.asarray(history, dtype=np.float64)
-    except (TypeError, ValueError, OverflowError):
-        raise ObservationError("history must be an array of numbers, (H, 4) or (N, H, 4)") from None
-    if array.ndim == 2:
-        array = array[None]
-    if array.ndim != 3 or array.shape[2] != N_STATE_FEATURES or array.shape[1] < 1:
-        raise ObservationError(f"history must be (H, 4) or (N, H, 4), got shape {np.shape(history)}")
-    for name, column in (("gap", Feature.GAP), ("v_leader", Feature.V_LEADER), ("v_follower", Feature.V_FOLLOWER)):
-        _check_values(f"history {name}", array[:, :, column], *_LIMITS[name])
-    if not (np.abs(array[:, :, Feature.DV]) <= MAX_SPEED).all():  # NaN fails too
-        raise ObservationError(f"history dv must be finite and within +-{MAX_SPEED:g} m/s")
-    if array.shape[1] < h:
-        array = np.concatenate([np.repeat(array[:, :1], h - array.shape[1], axis=1), array], axis=1)
-    return array[:, -h:]
-
-
-def _renamed_speeds(v_follower: Any, v_leader: Any, v_ego: Any, v_lead: Any) -> tuple[Any, Any]:
-    """(v_follower, v_leader) of a :meth:`Follower.step` call that may use the former keywords ``v_ego`` and
-    ``v_lead`` (with a ``DeprecationWarning``); a speed given twice or not at all is a ``TypeError``."""
-    if v_ego is not None:
-        if v_follower is not None:
-            raise TypeError("Follower.step() got both 'v_follower' and its former name 'v_ego'")
-        warnings.warn("Follower.step(v_ego=...) is deprecated, use v_follower=...", DeprecationWarning, stacklevel=3)
-        v_follower = v_ego
-    if v_lead is not None:
-        if v_leader is not None:
-            raise TypeError("Follower.step() got both 'v_leader' and its former name 'v_lead'")
-        warnings.warn("Follower.step(v_lead=...) is deprecated, use v_leader=...", DeprecationWarning, stacklevel=3)
-        v_leader = v_lead
-    if v_follower is None or v_leader is None:
-        raise TypeError("Follower.step() needs gap, v_follower and v_leader")
-    return v_follower, v_leader
 
 
 class Follower:
@@ -321,12 +268,12 @@ class Follower:
         if (psi is None) == (factor is None):
             raise EditFollowerError("set_discourtesy takes either psi or factor, not both and not neither")
         if factor is not None:
-            factor_array = _as_vector("factor", factor)
+            factor_array = as_vector("factor", factor)
             if not (np.isfinite(factor_array).all() and (factor_array > 0).all()):
                 raise EditFollowerError(f"discourtesy factor must be finite and positive, got {factor}")
             request = self._request(self._style, self._n, factor=factor_array)
         else:
-            request = self._request(self._style, self._n, psi=_as_vector("psi", psi))
+            request = self._request(self._style, self._n, psi=as_vector("psi", psi))
         self._psi, self._factor = request
         self._factor_kept = factor is not None
         self._begin_due = True
@@ -342,7 +289,7 @@ class Follower:
         self._check_knob()
         if self.metric != "headway":
             raise EditFollowerError(f"{self.name} follows the {self.metric} metric: a time gap needs a headway model")
-        gap_s = _as_vector("time gap", seconds)
+        gap_s = as_vector("time gap", seconds)
         if not (np.isfinite(gap_s).all() and (gap_s > 0).all()):
             raise EditFollowerError(f"time gap must be finite and positive seconds, got {seconds}")
         self.set_discourtesy(psi=1.0 / gap_s)
@@ -409,7 +356,7 @@ class Follower:
             EditFollowerError: the kept request, on the new style, is outside :attr:`psi_range` or for another
                 number of vehicles. Either way the follower is left as it was.
         """
-        given = None if history is None else _checked_history(history, self.history_steps)
+        given = None if history is None else checked_history(history, self.history_steps)
         style, source = self._style_of(given)
         if self.conditioned:  # a factor is re-applied to the new style, an absolute psi stays (checked, not kept)
             kept = {"factor": self._factor} if self._factor_kept else {"psi": self._psi}
@@ -497,7 +444,7 @@ class Follower:
                 step is kept (the model, its history and the filter are as before it).
         """
         if v_follower is None or v_leader is None or v_ego is not None or v_lead is not None:
-            v_follower, v_leader = _renamed_speeds(v_follower, v_leader, v_ego, v_lead)
+            v_follower, v_leader = renamed_speeds(v_follower, v_leader, v_ego, v_lead)
         floats = type(gap) in FLOAT_TYPES and type(v_follower) in FLOAT_TYPES and type(v_leader) in FLOAT_TYPES
         if floats and self._n in (None, 1):
             try:
@@ -529,8 +476,8 @@ class Follower:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int | None]:
         """The checked observations (gap [m], v_follower, v_leader [m/s]) as float64 (N,) arrays (allocating the
         buffers at the first step), and the number of vehicles they gave (None: all scalars)."""
-        gap_a = _as_vector("gap", gap)
-        follower_a, leader_a = _as_vector("v_follower", v_follower), _as_vector("v_leader", v_leader)
+        gap_a = as_vector("gap", gap)
+        follower_a, leader_a = as_vector("v_follower", v_follower), as_vector("v_leader", v_leader)
         if not (gap_a.ndim == follower_a.ndim == leader_a.ndim == 1 and len(gap_a) == len(follower_a) == len(leader_a)):
             try:  # scalars or mixed shapes (the simulator's (N,) arrays skip np.broadcast_arrays' cost)
                 gap_a, follower_a, leader_a = np.broadcast_arrays(gap_a, follower_a, leader_a)
@@ -539,8 +486,8 @@ class Follower:
                 raise ObservationError(f"gap, v_follower and v_leader shapes {shapes} do not broadcast") from None
         for name, array in (("gap", gap_a), ("v_follower", follower_a), ("v_leader", leader_a)):
             # two reductions, no temporaries: min is NaN (and fails >= 0) if any value is NaN
-            if array.size and not (array.min() >= 0.0 and array.max() <= _LIMITS[name][0]):
-                _check_values(name, array, *_LIMITS[name])
+            if array.size and not (array.min() >= 0.0 and array.max() <= LIMITS[name][0]):
+                check_values(name, array, *LIMITS[name])
         given = gap_a.shape[0] if gap_a.ndim else None
         if self._n is None:
             self._allocate(given or (len(self._psi) if self._psi.ndim == 1 else 1))
@@ -555,7 +502,7 @@ class Follower:
         """:meth:`step` for one vehicle given plain floats: the same numbers with less per-call overhead."""
         if not (0.0 <= gap <= MAX_GAP and 0.0 <= v_follower <= MAX_SPEED and 0.0 <= v_leader <= MAX_SPEED):  # NaN too
             for name, value in (("gap", gap), ("v_follower", v_follower), ("v_leader", v_leader)):
-                _check_values(name, np.asarray([value]), *_LIMITS[name])
+                check_values(name, np.asarray([value]), *LIMITS[name])
         if self._n is None:
             self._allocate(len(self._psi) if self._psi.ndim == 1 else 1)
         # one write in Feature order [gap, v_leader, v_follower, dv]; dv is the float32 of the float64
