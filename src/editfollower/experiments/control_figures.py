@@ -68,29 +68,7 @@ def draw_figures(
         f"closed loop with the event's factor-1 discourtesy psi (each model's own psi metric and training anchor) "
         f"multiplied by a factor ({f_text})."
     )
-    picks = density_factors(factors)
-    colors = plots.factor_colors([factors[i] for i in picks])
-    density = []
-    for m in models:
-        gaps = {k: time_gaps(m.sweep.rollouts[k], m.windows) for k in picks}
-        mean = {k: f"{g.mean():.2f} s" if g.size else "none moving" for k, g in gaps.items()}
-        curves = tuple((f"psi x {factors[k]:g} (mean {mean[k]})", gaps[k]) for k in picks)
-        recorded = recorded_time_gaps(m.windows)
-        reference = (f"recorded followers (mean {recorded.mean():.2f} s)", recorded) if recorded.size else None
-        density.append(plots.DensityPanel(m.label, curves, tuple(colors), reference))
-    keep(
-        "time_gap_density",
-        plots.plot_densities(
-            density,
-            figures / "time_gap_density",
-            title="Time-gap distribution when the requested discourtesy psi is scaled to "
-            + ", ".join(f"{100 * factors[i]:g} %" for i in picks),
-            caption=protocol + " Time gap = gap / follower speed, every horizon sample with speed > "
-            f"{MIN_SPEED_FOR_TIME_GAP:g} m/s, pooled over "
-            "events; Gaussian kernel density (Scott's bandwidth). A working knob shifts the curves apart (for the "
-            "headway metric, more psi = shorter time gaps).",
-        ),
-    )
+    keep("time_gap_density", _density_figure(models, figures / "time_gap_density", factors, protocol))
     keep(
         "requested_vs_behaved",
         plots.plot_requested_vs_behaved(
@@ -128,6 +106,33 @@ def draw_figures(
         keep(f"case_{m.slug}", plot_case(m, figures / f"case_{m.slug}", protocol))
         keep(f"sine_{m.slug}", plot_sine(m, figures / f"sine_{m.slug}"))
     return written
+
+
+def _density_figure(
+    models: Sequence[ModelControllability], stem: Path, factors: Sequence[float], protocol: str
+) -> tuple[Path, Path]:
+    """The time-gap densities of every model at the factors :func:`density_factors` picks, beside the recorded
+    followers' (``protocol``: the caption's first sentence); returns (png, svg)."""
+    picks = density_factors(factors)
+    colors = plots.factor_colors([factors[i] for i in picks])
+    density = []
+    for m in models:
+        gaps = {k: time_gaps(m.sweep.rollouts[k], m.windows) for k in picks}
+        mean = {k: f"{g.mean():.2f} s" if g.size else "none moving" for k, g in gaps.items()}
+        curves = tuple((f"psi x {factors[k]:g} (mean {mean[k]})", gaps[k]) for k in picks)
+        recorded = recorded_time_gaps(m.windows)
+        reference = (f"recorded followers (mean {recorded.mean():.2f} s)", recorded) if recorded.size else None
+        density.append(plots.DensityPanel(m.label, curves, tuple(colors), reference))
+    return plots.plot_densities(
+        density,
+        stem,
+        title="Time-gap distribution when the requested discourtesy psi is scaled to "
+        + ", ".join(f"{100 * factors[i]:g} %" for i in picks),
+        caption=protocol + " Time gap = gap / follower speed, every horizon sample with speed > "
+        f"{MIN_SPEED_FOR_TIME_GAP:g} m/s, pooled over "
+        "events; Gaussian kernel density (Scott's bandwidth). A working knob shifts the curves apart (for the "
+        "headway metric, more psi = shorter time gaps).",
+    )
 
 
 def _level_labels(factors: np.ndarray, requested: np.ndarray, behaved_psi: np.ndarray) -> tuple[str, ...]:

@@ -84,22 +84,8 @@ def trajectory_figure(
                     row == 0,
                 )
             )
-        crash = np.flatnonzero(current.collided)
-        if attribute == "gap" and crash.size:
-            k = int(crash[0])
-            data.append(
-                {
-                    "type": "scatter",
-                    "mode": "markers",
-                    "x": [k * current.dt],
-                    "y": [0.0],
-                    "xaxis": "x",
-                    "yaxis": "y2",
-                    "name": "collision",
-                    "marker": {"symbol": "x", "size": 14, "color": "#d62728"},
-                    "showlegend": True,
-                }
-            )
+        if attribute == "gap" and (marker := _collision_marker(current)) is not None:
+            data.append(marker)
     layout: dict[str, Any] = {
         "height": FIGURE_HEIGHT,
         "margin": {"l": 70, "r": 20, "t": 90 if title else 60, "b": 50},
@@ -151,6 +137,24 @@ def _line(
         "showlegend": legend,
         "line": {"color": color, "width": width, "dash": dash},
         "hovertemplate": "%{y:.2f}",
+    }
+
+
+def _collision_marker(trace: Trace) -> dict[str, Any] | None:
+    """A cross on the gap panel (the second) where ``trace`` first collides; None without a collision."""
+    crash = np.flatnonzero(trace.collided)
+    if not crash.size:
+        return None
+    return {
+        "type": "scatter",
+        "mode": "markers",
+        "x": [int(crash[0]) * trace.dt],
+        "y": [0.0],
+        "xaxis": "x",
+        "yaxis": "y2",
+        "name": "collision",
+        "marker": {"symbol": "x", "size": 14, "color": "#d62728"},
+        "showlegend": True,
     }
 
 

@@ -118,11 +118,7 @@ def run_sumo(
     if psi_factors is None and follower.conditioned:
         psi_factors = DEFAULT_FACTORS
     overrides = {"duration_s": duration_s, "n_vehicles": n_vehicles, "warmup_s": warmup_s}
-    overrides["penetration"] = penetration
-    if isinstance(scenario, Scenario):
-        spec = replace(scenario, **{k: v for k, v in overrides.items() if v is not None}, dt=follower.dt)
-    else:
-        spec = make_scenario(scenario, **overrides, dt=follower.dt)
+    spec = _scenario_spec(scenario, follower.dt, {**overrides, "penetration": penetration})
     runs = plans(spec, follower.name, psi_factors, baselines)
     if not runs:
         raise EditFollowerError("run_sumo: nothing to run (no psi factors and no SUMO baselines)")
@@ -140,7 +136,6 @@ def run_sumo(
         collisions = pd.DataFrame(crashes, columns=["run", "time_s", "collider", "victim"])
         paths: dict[str, Path] = {}
         if out is not None:
-            out = Path(out)
             meta = {
                 "checkpoint": str(checkpoint),
                 "model": follower.name,
@@ -150,11 +145,26 @@ def run_sumo(
                 "seed": seed,
                 "scenario": asdict(spec),
             }
-            paths["fcd"] = write_fcd(fcd, out / "fcd.parquet", meta)
-            paths.update(write_summary(summary, collisions, out, meta))
-            paths["figure"] = plot_speeds(fcd, summary, spec, out / "speeds.png")
-            paths["sumo_files"] = work
+            paths = {**_write_outputs(Path(out), fcd, summary, collisions, spec, meta), "sumo_files": work}
     return SumoResult(spec, sumo.name, follower.name, fcd, summary, collisions, paths)
+
+
+def _scenario_spec(scenario: str | Scenario, dt: float, overrides: dict[str, float | None]) -> Scenario:
+    """The scenario to run at the model's step ``dt`` [s]: a named one made with ``overrides``, or a given one with
+    the overrides that are not None."""
+    if isinstance(scenario, Scenario):
+        return replace(scenario, **{k: v for k, v in overrides.items() if v is not None}, dt=dt)
+    return make_scenario(scenario, **overrides, dt=dt)
+
+
+def _write_outputs(
+    out: Path, fcd: pd.DataFrame, summary: pd.DataFrame, collisions: pd.DataFrame, spec: Scenario, meta: dict
+) -> dict[str, Path]:
+    """``fcd.parquet``, the summary files and ``speeds.png`` into ``out``; returns their paths by name."""
+    paths = {"fcd": write_fcd(fcd, out / "fcd.parquet", meta)}
+    paths.update(write_summary(summary, collisions, out, meta))
+    paths["figure"] = plot_speeds(fcd, summary, spec, out / "speeds.png")
+    return paths
 
 
 class _Comparison:
