@@ -19,7 +19,7 @@ from editfollower.errors import EditFollowerError
 from editfollower.follower import MAX_GAP, MAX_SPEED, Follower
 from editfollower.metrics import time_gaps
 from editfollower.models import ModelConfig, build_model
-from editfollower.physics import Rollout
+from editfollower.physics import Rollout, advance
 from editfollower.safety import SafetyConfig
 from editfollower.sim.profiles import (
     LeadProfile,
@@ -179,6 +179,23 @@ def test_platoon_vehicles_follow_the_vehicle_ahead(untrained):
     later = string_stability(result, "max_dev")  # the first quarter (15 s) left out by default
     v = result.speed[:2, 150:]
     np.testing.assert_allclose(later[0, 1], np.abs(v[1] - v[1].mean()).max() / np.abs(v[0] - v[0].mean()).max())
+
+
+def test_every_vehicle_moves_by_physics_advance(untrained):
+    """Each recorded step is advance's (speed and gap), a platoon vehicle's leader at t + dt the vehicle ahead."""
+    follower = Follower.load(untrained["IDM"])
+    profile = sine(DT, mean=20.0, amplitude=3.0, period_s=15.0, duration_s=20.0)
+    result = simulate(follower, profile, platoon_size=3, warmup_s=5.0)
+    as_t = lambda x: torch.from_numpy(np.ascontiguousarray(x))  # noqa: E731
+    command, v_next, gap_next = advance(
+        *(as_t(x[:, :-1]) for x in (result.gap, result.speed, result.lead_speed)),
+        as_t(result.lead_speed[:, 1:]),
+        as_t(result.command[:, :-1]),
+        DT,
+    )
+    np.testing.assert_array_equal(v_next.numpy(), result.speed[:, 1:])
+    np.testing.assert_array_equal(gap_next.numpy(), result.gap[:, 1:])
+    np.testing.assert_array_equal(command.numpy(), result.command[:, :-1])
 
 
 def test_amplification_is_the_ratio_of_speed_variations():

@@ -4,6 +4,7 @@ the cost of the knob at factor 1, comfort and safety against the product aims, a
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -12,7 +13,13 @@ import pytest
 from editfollower.experiments.records import Results, write_results
 from editfollower.experiments.report import build_report
 from editfollower.experiments.verdict import verdict
-from editfollower.knob import FACTOR_ONE_COST_MAX
+from editfollower.knob import (
+    COMFORT_JERK_RATIO_MAX,
+    COMFORT_RMS_JERK_MAX,
+    FACTOR_ONE_COST_MAX,
+    comfort_excess,
+    comfort_gap,
+)
 
 #: Sweep figures of a knob that meets every aim (headway included).
 GOOD = {
@@ -215,3 +222,29 @@ def test_no_results_no_verdict(tmp_path: Path, run: Path) -> None:
     (run / "benchmark" / "results.json").write_text(json.dumps({"records": []}))  # unusable: no verdict, one note
     lenient = build_report(run, tmp_path / "b.html", strict=False)
     assert lenient.sections[0] == "Dataset summary" and len(lenient.skipped) == 1
+
+
+def test_the_comfort_judge_is_knobs_and_judges_like_with_like() -> None:
+    """comfort_excess is the one judge (the verdict and training's comfort_gap read it); the ratio of the aim is a
+    sweep's worst factor over the baseline's RMS jerk, pooled alike (metrics.rms_jerk)."""
+    assert comfort_excess(2.0) == {"absolute": 0.0}  # a baseline: the absolute aim alone
+    assert comfort_excess(3.0) == {"absolute": pytest.approx(3.0 / COMFORT_RMS_JERK_MAX - 1.0)}
+    excess = comfort_excess(2.0, reference=1.0)
+    assert excess == {"absolute": 0.0, "relative": pytest.approx(2.0 / (COMFORT_JERK_RATIO_MAX * 1.0) - 1.0)}
+    assert comfort_excess(1.4, reference=1.0)["relative"] == 0.0
+    assert math.isnan(comfort_excess(1.0, reference=math.nan)["relative"])  # no baseline: not judged
+    assert math.isnan(comfort_excess(1.0, reference=0.0)["relative"])
+    assert all(math.isnan(e) for e in comfort_excess(math.nan, reference=1.0).values())
+    # comfort_gap is the larger excess of the sweep's worst factor, 0 where nothing can be judged
+    assert comfort_gap((0.5, 1.0, 1.5), (0.6, 0.2, 0.45), reference=0.5) == 0.0
+    assert comfort_gap((0.5, 1.0, 1.5), (3.0, 2.0, 1.0)) == pytest.approx(max(comfort_excess(3.0, 2.0).values()))
+    # the verdict: 1.6 m/s^3 at the worst factor is 1.6x the baseline's 1.0 (missed), and within 2.5 m/s^3
+    records = [
+        _record("lstm", None, 0, spacing_mse=40.0, rms_jerk=1.0),
+        _record("lstm", "headway", 0, anchor_spacing_mse=40.0, **{**GOOD, "sweep_rms_jerk_max": 1.6}),
+    ]
+    (line,) = [x for x in _lines(records)["Comfort and safety"] if x.startswith("Edit_LSTM")]
+    assert line.startswith("Edit_LSTM (headway): jerk missed (max RMS over the sweep 1.6 m/s^3, 1.6x LSTM's;")
+    records[1]["sweep_rms_jerk_max"] = 1.5
+    (line,) = [x for x in _lines(records)["Comfort and safety"] if x.startswith("Edit_LSTM")]
+    assert line.startswith("Edit_LSTM (headway): jerk met")
