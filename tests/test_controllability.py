@@ -27,7 +27,7 @@ from editfollower.experiments.control_analysis import (
 )
 from editfollower.experiments.control_summary import SUMMARY_COLUMNS, read_control_summary
 from editfollower.experiments.controllability import CSV_COLUMNS, format_summary, run_controllability
-from editfollower.metrics import Sweep, collision_rate, sweep
+from editfollower.metrics import Sweep, collision_rate, pooled_rms, sweep
 from editfollower.models import ModelConfig, build_model
 from editfollower.physics import (
     IDM_DEFAULTS,
@@ -139,6 +139,10 @@ def test_json_summary_and_terminal_table(result):
     assert record["summary"]["sweep_spearman"] == pytest.approx(result.models[0].summary["sweep_spearman"])
     assert len(record["events"]) == len(result.models[0].event_ids)
     assert len(record["per_factor"]["behaved_psi_mean"]) == len(FACTORS)
+    # a factor's RMS jerk is pooled over the events as every RMS jerk is (metrics.pooled_rms)
+    events_jerk = np.array([e["rms_jerk"] for e in record["events"]])
+    np.testing.assert_allclose(record["per_factor"]["rms_jerk"], pooled_rms(events_jerk), rtol=1e-12)
+    assert max(record["per_factor"]["rms_jerk"]) == pytest.approx(record["summary"]["sweep_rms_jerk_max"])
     assert [c["rule"] for c in record["case_events"]] == ["most varying leader", "median leader"]
     assert [s["checkpoint"].endswith("lstm/model.pt") for s in data["skipped"]] == [True]
     summary = pd.read_csv(result.out / "summary.csv")

@@ -111,7 +111,7 @@ class ModelControllability:
         name, metric: architecture and psi metric. split, split_seed: evaluation split. event_ids: (N,) one per
         window row. same_data: the events are the checkpoint's training data (same fingerprint).
         summary: the numbers of ``SUMMARY_COLUMNS`` (control_summary). per_factor: per-factor means over events
-        (lists of K).
+        (lists of K; the RMS jerk pooled over them, :meth:`~editfollower.metrics.Sweep.rms_jerk_per_factor`).
         sweep: the sweep (rollouts included). windows: the N evaluation windows. case_events: the picked events.
         sine: the sine-wave case. psi_median: the training median psi [raw].
     """
@@ -374,7 +374,7 @@ def analyse_checkpoint(
         "time_gap_mean_s": means(s.time_gap_mean),
         "gap_mean_m": means(s.gap_mean),
         "speed_mean_mps": means(s.speed_mean),
-        "rms_jerk": means(s.rms_jerk),
+        "rms_jerk": [float(v) for v in s.rms_jerk_per_factor()],  # pooled over events, as every RMS jerk
     }
     picks = pick_case_events(windows.leader_speed.numpy(), windows.mask.numpy())
     cases = tuple(CaseEvent(i, event_ids[i], rule, std) for i, rule, std in picks)

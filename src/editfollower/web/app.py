@@ -33,6 +33,7 @@ from editfollower.web.engine import (
     METRIC_HELP,
     REFERENCE_FACTORS,
     SYNTHETIC_SCENARIOS,
+    TTC_CAP_S,
     Explorer,
     LoadedModel,
     Style,
@@ -155,7 +156,7 @@ def _summary_table(rows: Sequence[tuple[str, Trace]], unit: str) -> Any:
             number(s["psi"], 3),
             number(s["mean_time_gap_s"]),
             number(s["min_gap_m"], 1),
-            "none" if ttc >= 100 else f"{ttc:.1f}",
+            "none" if ttc >= TTC_CAP_S else f"{ttc:.1f}",
             f"{s['interventions']}",
         ]
         if s["collided"]:
