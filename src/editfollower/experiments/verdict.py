@@ -151,7 +151,7 @@ def verdict(records: Sequence[Mapping[str, Any]], run_dir: Path | None = None) -
         line, comfort_ok, safe = _edit_comfort_line(m, own)
         comfort.append(line)
         judged = (("cost", cost_ok), ("jerk", comfort_ok), ("collisions", safe))
-        missed_aims[m.label] = [f"{aim} {verdict}" for aim, verdict in judged if verdict != "met"]
+        missed_aims[m.label] = [f"{aim} {judgement}" for aim, judgement in judged if judgement != "met"]
     accuracy = _accuracy_lines(baseline.get("idm"), baselines, edits)
     return [
         ("Which knobs work", knobs),
