@@ -20,7 +20,6 @@ from editfollower.experiments.control_analysis import (
     check_factors,
     density_factors,
     find_checkpoints,
-    idm_equilibrium_gap,
     leader_speed_std,
     pick_case_events,
     sine_windows,
@@ -28,9 +27,15 @@ from editfollower.experiments.control_analysis import (
 )
 from editfollower.experiments.control_summary import SUMMARY_COLUMNS, read_control_summary
 from editfollower.experiments.controllability import CSV_COLUMNS, format_summary, run_controllability
-from editfollower.metrics import Sweep, collision_rate, sweep
+from editfollower.metrics import Sweep, collision_rate, pooled_rms, sweep
 from editfollower.models import ModelConfig, build_model
-from editfollower.physics import IDM_DEFAULTS, IDMParams, Rollout, idm_acceleration
+from editfollower.physics import (
+    IDM_DEFAULTS,
+    IDMParams,
+    Rollout,
+    idm_acceleration,
+    idm_equilibrium_gap,
+)
 from editfollower.plots import gaussian_kde, scott_bandwidth
 from editfollower.windows import Normalization, make_windows
 from tests.helpers import make_event
@@ -134,6 +139,10 @@ def test_json_summary_and_terminal_table(result):
     assert record["summary"]["sweep_spearman"] == pytest.approx(result.models[0].summary["sweep_spearman"])
     assert len(record["events"]) == len(result.models[0].event_ids)
     assert len(record["per_factor"]["behaved_psi_mean"]) == len(FACTORS)
+    # a factor's RMS jerk is pooled over the events as every RMS jerk is (metrics.pooled_rms)
+    events_jerk = np.array([e["rms_jerk"] for e in record["events"]])
+    np.testing.assert_allclose(record["per_factor"]["rms_jerk"], pooled_rms(events_jerk), rtol=1e-12)
+    assert max(record["per_factor"]["rms_jerk"]) == pytest.approx(record["summary"]["sweep_rms_jerk_max"])
     assert [c["rule"] for c in record["case_events"]] == ["most varying leader", "median leader"]
     assert [s["checkpoint"].endswith("lstm/model.pt") for s in data["skipped"]] == [True]
     summary = pd.read_csv(result.out / "summary.csv")
@@ -201,7 +210,7 @@ def test_sine_windows_start_in_idm_equilibrium():
     w = sine_windows(3, lead, dt=0.1, history_s=4.0)
     assert w.history.shape == (3, 40, 4) and w.leader_speed.shape == (3, 300)
     assert bool(w.mask.all()) and bool(torch.isnan(w.speed).all()) and w.psi == {}
-    gap = idm_equilibrium_gap(20.0)
+    gap = float(idm_equilibrium_gap(20.0))
     assert gap == pytest.approx(34.405, abs=0.001)  # (2 + 20 * 1.5) / sqrt(1 - (20 / 33)^4)
     np.testing.assert_allclose(w.history[0].numpy(), np.tile([gap, 20.0, 20.0, 0.0], (40, 1)), rtol=1e-6)
     params = IDMParams(**{k: torch.tensor(v, dtype=torch.float64) for k, v in IDM_DEFAULTS.items()})

@@ -3,8 +3,10 @@
 - :func:`spacing_update`: the paper's trapezoid gap update (eq. 2).
 - :func:`idm_acceleration`: the Intelligent Driver Model with guards so that no finite input gives NaN, and
   optionally its constant-acceleration heuristic (the ACC model of Kesting, Treiber and Helbing, 2010).
+- :func:`idm_equilibrium_gap`: the gap at which an IDM follower behind a leader at its own speed holds it.
 - :func:`mean_square_jerk`: the comfort figure of a horizon, for the training loss and the sweep alike.
-- :func:`advance`: one closed-loop step (bounded command, speed >= 0, trapezoid gap); every closed loop uses it.
+- :func:`advance`: one closed-loop step (bounded command, speed >= 0, trapezoid gap); every closed loop uses it
+  (:func:`next_speed` is its speed half, for a simulator that needs a simulated leader's next speed first).
 - :func:`rollout`: the closed loop that drives every model through the horizon. At each step the policy sees
   the simulated gap and speed of its own follower (never the recorded follower) and the recorded leader, and
   returns an acceleration; gradients flow through the whole loop. A model's registered fast path
@@ -82,6 +84,26 @@ class IDMParams:
 
 #: Typical passenger-car IDM parameters (Treiber & Kesting), the starting point of the global IDM fit.
 IDM_DEFAULTS: dict[str, float] = {"v0": 33.0, "T": 1.5, "a": 1.0, "b": 1.5, "delta": 4.0, "s0": 2.0}
+#: [-] the cap on ``v / v0`` in :func:`idm_equilibrium_gap`: at the desired speed the equilibrium gap is infinite.
+EQUILIBRIUM_SPEED_RATIO_MAX = 0.95
+
+
+def idm_equilibrium_gap(v_follower: Tensor | float, p: IDMParams | None = None) -> Tensor:
+    """Gap [m] at which an IDM follower at ``v_follower`` [m/s] behind a leader at the same speed does not
+    accelerate: ``(s0 + v T) / sqrt(1 - min(v / v0, EQUILIBRIUM_SPEED_RATIO_MAX)^delta)``.
+
+    Args:
+        v_follower: (B,) or () speed [m/s]; a float becomes a float64 () tensor.
+        p: the IDM parameters, broadcastable to ``v_follower``; None: :data:`IDM_DEFAULTS` (float64).
+
+    Returns:
+        The gap, of the broadcast shape of ``v_follower`` and ``p``.
+    """
+    v = v_follower if isinstance(v_follower, Tensor) else torch.tensor(float(v_follower), dtype=torch.float64)
+    if p is None:
+        p = IDMParams(**{k: torch.tensor(value, dtype=torch.float64) for k, value in IDM_DEFAULTS.items()})
+    ratio = (v / p.v0).clamp(max=EQUILIBRIUM_SPEED_RATIO_MAX) ** p.delta
+    return (p.s0 + v * p.T) / torch.sqrt(1 - ratio)
 
 
 def idm_acceleration(gap: Tensor, v_follower: Tensor, v_leader: Tensor, p: IDMParams, coolness: float = 0.0) -> Tensor:
@@ -189,9 +211,16 @@ def advance(
         (command after the :data:`ACCEL_LIMIT` bound [m/s^2], v_follower at t + dt [m/s], gap at t + dt [m]),
         each (B,). Every closed loop (rollouts, the simulator, the reference tests) steps with this function.
     """
-    command = command.clamp(-ACCEL_LIMIT, ACCEL_LIMIT)
-    v_next = (v_follower + dt * command).clamp_min(0.0)
+    command, v_next = next_speed(v_follower, command, dt)
     return command, v_next, spacing_update(gap, v_leader - v_follower, v_leader_next - v_next, dt)
+
+
+def next_speed(v_follower: Tensor, command: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+    """The speed half of :func:`advance`: (command after the :data:`ACCEL_LIMIT` bound [m/s^2], v_follower at
+    t + dt, never below 0 [m/s]), each (B,) from (B,) speeds [m/s] and commands [m/s^2]. For a closed loop whose
+    leader is itself simulated (a platoon), whose speed at t + dt :func:`advance` needs first."""
+    command = command.clamp(-ACCEL_LIMIT, ACCEL_LIMIT)
+    return command, (v_follower + dt * command).clamp_min(0.0)
 
 
 def rollout(policy: Policy, history: Tensor, leader_speed: Tensor, dt: float, psi: Tensor | None = None) -> Rollout:
