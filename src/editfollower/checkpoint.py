@@ -24,9 +24,10 @@ import numpy as np
 import torch
 
 from editfollower import __version__, reference
+from editfollower.config import ConfigError, ModelConfig, RunConfig, load_run_config
 from editfollower.errors import DataError, SchemaError
 from editfollower.files import atomic_write
-from editfollower.models import CarFollowingModel, ModelConfig, build_model
+from editfollower.models import CarFollowingModel, build_model
 from editfollower.types import Event
 from editfollower.windows import Normalization
 
@@ -59,29 +60,35 @@ def dataset_fingerprint(events: Sequence[Event]) -> str:
 
 @dataclass(frozen=True)
 class Checkpoint:
-    """A loaded checkpoint: the model (in eval mode) and everything stored with it."""
+    """A loaded checkpoint: the model (in eval mode) and everything stored with it; ``run_config`` is what it was
+    trained with (:func:`~editfollower.config.load_run_config`: older files migrated, nothing left to default)."""
 
     model: CarFollowingModel
-    config: ModelConfig
+    run_config: RunConfig
     normalization: Normalization
-    train_config: dict[str, Any]
     fingerprint: str
     version: str
     extra: dict[str, Any]
     path: Path
 
+    @property
+    def config(self) -> ModelConfig:
+        """The model's architecture (``run_config.model``)."""
+        return self.run_config.model
+
 
 def checkpoint_payload(
-    model: CarFollowingModel, train_config: dict[str, Any], fingerprint: str, extra: dict[str, Any] | None = None
+    model: CarFollowingModel, run: RunConfig, fingerprint: str, extra: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """The dict a checkpoint file holds (plain types and tensors only)."""
+    """The dict a checkpoint file holds (plain types and tensors only); ``run``'s model is ``model.config``."""
+    if run.model != model.config:
+        raise ValueError(f"checkpoint_payload: the run's model {run.model} is not the model's {model.config}")
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "package_version": __version__,
-        "model_config": model.config.to_dict(),
+        "run_config": run.to_dict(),
         "normalization": model.normalization.to_dict(),
-        "train_config": dict(train_config),
         "dataset_fingerprint": fingerprint,
         "state_dict": model.state_dict(),
         "extra": dict(extra or {}),
@@ -103,15 +110,9 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     return atomic_write(path, write, suffix=".pt")
 
 
-#: Keys every checkpoint holds; a file without one of them is refused.
-REQUIRED_KEYS = (
-    "package_version",
-    "model_config",
-    "normalization",
-    "train_config",
-    "dataset_fingerprint",
-    "state_dict",
-)
+#: Keys every checkpoint holds; a file without one of them is refused. Its configuration is ``run_config``, or in
+#: a file from before it ``model_config`` and ``train_config``.
+REQUIRED_KEYS = ("package_version", "normalization", "dataset_fingerprint", "state_dict")
 
 
 def _check_archive(path: Path) -> None:
@@ -162,6 +163,8 @@ def read_payload(path: str | Path) -> dict[str, Any]:
             path,
         )
     missing = [key for key in REQUIRED_KEYS if key not in payload]
+    if "run_config" not in payload:
+        missing += [key for key in ("model_config", "train_config") if key not in payload]
     if missing:
         raise SchemaError(f"checkpoint lacks {', '.join(missing)}", path)
     return payload
@@ -206,7 +209,11 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     path = reference.resolve(path)
     payload = read_payload(path)
     try:
-        config = ModelConfig.from_dict(payload["model_config"])
+        run = load_run_config(payload, "its configuration")
+    except ConfigError as error:
+        raise SchemaError(f"checkpoint content does not rebuild a model: {error}", path) from None
+    config = run.model
+    try:
         normalization = Normalization.from_dict(payload["normalization"])
         model = build_model(config, normalization)
         model.load_state_dict(payload["state_dict"])
@@ -217,9 +224,8 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     model.eval()
     return Checkpoint(
         model=model,
-        config=config,
+        run_config=run,
         normalization=normalization,
-        train_config=payload.get("train_config", {}),
         fingerprint=payload.get("dataset_fingerprint", ""),
         version=payload.get("package_version", ""),
         extra=payload.get("extra", {}),

@@ -29,13 +29,11 @@ from editfollower.cli_commands import (
     cmd_sumo,
     cmd_train,
 )
+from editfollower.cli_config import add_config_flags
 from editfollower.errors import EditFollowerError
+from editfollower.presets import load_preset
 
 CHECKPOINT_HELP = "a trained checkpoint (model.pt), or a shipped model's name: default (the headway ACC knob)"
-# the main command's defaults, here so that parsing does not import torch (tests/test_cli.py checks that
-# editfollower.pipeline keeps the same)
-DEFAULT_PIPELINE_BUDGET = 11.0  # [min] training time
-DEFAULT_PIPELINE_SEEDS = 3  # grouped split seeds
 
 
 def _add_criteria(parser: argparse.ArgumentParser) -> None:
@@ -47,101 +45,14 @@ def _add_criteria(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--ignore-lanes", action="store_true", help="keep events in which the follower changes lane")
 
 
-def _add_training_flags(p: argparse.ArgumentParser, single: bool) -> None:
-    """The TrainConfig flags of ``train`` (``single``: with seeds, budget and resume) and ``benchmark``."""
-    from editfollower.losses import ANCHORS
-    from editfollower.models.base import DEFAULT_REQUEST, REQUESTS
-    from editfollower.train import SELECTIONS, TrainConfig
-
-    d = TrainConfig()
-    g = p.add_argument_group("training (TrainConfig; defaults in brackets)")
-    g.add_argument("--epochs", type=int, help=f"most epochs [{d.epochs}]")
-    g.add_argument("--batch-size", type=int, help=f"windows per step [{d.batch_size}]")
-    g.add_argument("--lr", type=float, help=f"network learning rate [{d.lr:g}]")
-    g.add_argument("--alpha", type=float, help=f"courtesy loss weight [{d.alpha:g}]")
-    g.add_argument(
-        "--request-range",
-        metavar="LO,HI",
-        help=f"extra psi request factors [{','.join(map(str, d.request_range))}]",
-    )
-    g.add_argument("--extra-requests", type=int, help=f"extra psi requests per window [{d.extra_requests}]")
-    g.add_argument("--knob-weight", type=float, help=f"weight of the knob term, 0 = paper's recipe [{d.knob_weight:g}]")
-    g.add_argument("--rank-weight", type=float, help=f"weight of the knob-direction hinge [{d.rank_weight:g}]")
-    g.add_argument(
-        "--comfort-weight",
-        type=float,
-        help=f"weight of the comfort term of the knob's other settings, 0 = off [{d.comfort_weight:g}]",
-    )
-    g.add_argument(
-        "--jerk-weight",
-        type=float,
-        help=f"weight of the mean square jerk of the rollouts [m^2/s^6], 0 = off [{d.jerk_weight:g}]"
-        if single
-        else "weight of the mean square jerk of the Edit_ runs' rollouts [m^2/s^6] (a baseline takes its recipe's), "
-        f"0 = off [{d.jerk_weight:g}]",
-    )
-    g.add_argument(
-        "--knob-safety-weight",
-        type=float,
-        help="weight of the extra requests' safety per window, with late braking (DRAC over 2 m/s^2), 0 = off "
-        f"[{d.knob_safety_weight:g}]",
-    )
-    g.add_argument(
-        "--selection",
-        choices=SELECTIONS,
-        help="kept epoch: validation loss x (1 + knob and comfort shortfall on a validation sweep), or loss alone "
-        f"[{d.selection}]",
-    )
-    g.add_argument(
-        "--anchor",
-        choices=ANCHORS,
-        help="Edit_ psi requests are factors of: history = the calibrated psi of each window's own history "
-        f"(leak-free), recorded = the recorded horizon's psi (the paper's recipe) [{d.anchor}]",
-    )
+def _add_run_flags(p: argparse.ArgumentParser, single: bool) -> None:
+    """The run configuration's flags (generated from its fields; ``single``: ``train``'s, with seeds, budget,
+    warm start and resume), and the process flags."""
+    add_config_flags(p, per_run=single)
     if single:
-        g.add_argument("--seed", type=int, help=f"weights/shuffling seed [{d.seed}]")
-        g.add_argument("--split-seed", type=int, help=f"grouped split seed [{d.split_seed}]")
-        g.add_argument("--budget-minutes", type=float, help="stop after this wall time [none]")
-        g.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
-        g.add_argument(
-            "--warm-start",
-            metavar="MODEL_PT",
-            help="Edit_ only: start from this trained baseline (same model, events, split, --max-windows) [none]",
-        )
-    g.add_argument(
-        "--knob-only",
-        action="store_true",
-        default=None,
-        help="with a warm start: only the psi weights learn, the baseline's stay (with --request relative the "
-        "model drives as its baseline at factor 1) [off]",
-    )
-    g.add_argument("--max-windows", type=int, help="cap on training windows, for quick runs [all]")
-    g.add_argument("--device", help=f"cpu, cuda or cuda:N [{d.device}]")
-    g.add_argument("--hidden", type=int, help="hidden size / Transformer width [64]")
-    g.add_argument(
-        "--per-event", action="store_true", help="lstm_idm: one IDM parameter set per event (default: per step)"
-    )
-    g.add_argument(
-        "--request",
-        choices=REQUESTS,
-        help="Edit_ models: the network reads the request relative to the style the history shows, or absolute "
-        f"[per architecture: {', '.join(f'{k} {v}' for k, v in DEFAULT_REQUEST.items())}]",
-    )
-    g.add_argument(
-        "--knob-branch",
-        type=int,
-        metavar="WIDTH",
-        help="Edit_ lstm, transformer, per-step lstm_idm: psi moves the baseline network's command (lstm_idm: its "
-        "IDM parameters) through a knob branch of this width (the request relative; with --warm-start and "
-        "--knob-only the model is its baseline at factor 1), 0 = psi is a network input [0]",
-    )
-    g.add_argument(
-        "--cah",
-        action="store_true",
-        help="idm, lstm_idm: drive the ACC model (IDM with the constant-acceleration heuristic), not the plain IDM",
-    )
-    g.add_argument("--threads", type=int, help="torch CPU threads [torch's default]")
-    g.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+        p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    p.add_argument("--threads", type=int, help="torch CPU threads [torch's default]")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -203,20 +114,21 @@ def _add_data_verbs(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0, help="split seed (0)")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("pipeline", help="the main job on the bundled FHWA data")
+    job = load_preset("main").job  # the main job's seeds and budget: configs/main.toml
+    p = sub.add_parser("pipeline", help="the main job on the bundled FHWA data (the main preset)")
     p.add_argument("--out", default="runs/fhwa", help="output directory (runs/fhwa)")
     p.add_argument("--seed", type=int, default=0, help="first split seed (0)")
     p.add_argument(
         "--seeds",
         type=int,
-        default=DEFAULT_PIPELINE_SEEDS,
-        help=f"split seeds trained, from --seed on ({DEFAULT_PIPELINE_SEEDS})",
+        default=job["seeds"],
+        help=f"split seeds trained, from --seed on ({job['seeds']})",
     )
     p.add_argument(
         "--budget-minutes",
         type=float,
-        default=DEFAULT_PIPELINE_BUDGET,
-        help=f"training wall time for all the models together [{DEFAULT_PIPELINE_BUDGET:g}]",
+        default=job["budget_minutes"],
+        help=f"training wall time for all the models together [{job['budget_minutes']:g}]",
     )
     p.add_argument("--workers", type=int, help="training processes (one per core, at most 2)")
     p.add_argument("--data-only", action="store_true", help="stop after extract, label and summary")
@@ -305,8 +217,8 @@ def _add_model_verbs(sub: Any) -> None:
         required=True,
         help="Edit_ model's psi metric: speed, acceleration, jerk, headway; none = baseline",
     )
-    p.add_argument("--out", required=True, help="run directory (model.pt, last.pt, log.csv)")
-    _add_training_flags(p, single=True)
+    p.add_argument("--out", required=True, help="run directory (model.pt, last.pt, log.csv, config.toml)")
+    _add_run_flags(p, single=True)
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a checkpoint: accuracy, safety, leak-free row, controllability")
@@ -324,6 +236,7 @@ def _add_model_verbs(sub: Any) -> None:
     p.add_argument("--models", nargs="+", help="architectures (idm lstm lstm_idm transformer)")
     p.add_argument("--metrics", nargs="+", help="Edit_ models' psi metrics (speed acceleration jerk headway), or none")
     p.add_argument("--tables-only", action="store_true", help="only rebuild the tables from the runs in --out")
+    p.set_defaults(no_preset=False)
     p.add_argument(
         "--warm-start",
         dest="warm_start_runs",
@@ -331,12 +244,14 @@ def _add_model_verbs(sub: Any) -> None:
         help="each Edit_ run starts from its same-seed baseline (off)",
     )
     p.add_argument(
+        "--no-presets",
+        "--no-preset",
         "--no-recipes",
-        dest="recipes",
+        dest="presets",
         action="store_false",
-        help="train every Edit_ run with the shared settings; by default the leak-free runs of the models whose"
-        " aims the shared settings miss train with their measured recipes (experiments/recipes.py: warm starts,"
-        " knob-only, knob branches, knob safety; benchmark.md lists those it used)",
+        help="train every Edit_ run with the shared settings; by default each leak-free Edit_ run built as its"
+        " preset was measured on trains with it (configs/benchmark/*.toml; explicit flags win; benchmark.md lists"
+        " each run's resolved configuration)",
     )
     p.add_argument(
         "--shard",
@@ -344,7 +259,7 @@ def _add_model_verbs(sub: Any) -> None:
         help="train only share I (0-based) of N shares of the runs, balanced by expected training time, so N"
         " processes can share --out",
     )
-    _add_training_flags(p, single=False)
+    _add_run_flags(p, single=False)
     p.set_defaults(func=cmd_benchmark)
 
 

@@ -175,7 +175,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     """The main job on the bundled real data: extract, label, summarize, train, evaluate, controllability, report."""
     from editfollower.pipeline import run_pipeline
 
-    if args.budget_minutes <= 0:
+    if args.budget_minutes is not None and args.budget_minutes <= 0:
         raise EditFollowerError(f"--budget-minutes must be positive, got {args.budget_minutes:g}")
     run_pipeline(
         Path(args.out),
@@ -324,102 +324,77 @@ def _set_threads(threads: int | None) -> None:
         torch.set_num_threads(max(1, threads))
 
 
-def _request_range(text: str) -> tuple[float, float]:
-    try:
-        lo, hi = (float(x) for x in text.split(","))
-    except ValueError:
-        raise EditFollowerError(f"--request-range must be LO,HI (two numbers), got {text!r}") from None
-    if not 0 < lo <= hi:
-        raise EditFollowerError(f"--request-range needs 0 < LO <= HI, got {text!r}")
-    return lo, hi
-
-
-def train_config_from_args(args: argparse.Namespace, **fixed: Any):
-    """A TrainConfig from the training flags that were given (the rest keep TrainConfig's defaults)."""
-    from editfollower.train import TrainConfig
-
-    names = (
-        "epochs",
-        "batch_size",
-        "lr",
-        "alpha",
-        "extra_requests",
-        "knob_weight",
-        "rank_weight",
-        "comfort_weight",
-        "jerk_weight",
-        "knob_only",
-        "knob_safety_weight",
-        "seed",
-        "split_seed",
-        "budget_minutes",
-    )
-    values = {
-        k: getattr(args, k)
-        for k in (*names, "device", "max_windows", "selection", "anchor", "warm_start")
-        if getattr(args, k, None) is not None
-    }
-    if getattr(args, "request_range", None):
-        values["request_range"] = _request_range(args.request_range)
-    values.update(fixed)
-    return TrainConfig(**values)
-
-
 def _model_names(models: Sequence[str], metrics: Sequence[str]) -> None:
     from editfollower.experiments.benchmark import check_names
 
     check_names(models, metrics)
 
 
+def _check_architecture(model: str, settings: dict[str, dict[str, Any]]) -> None:
+    """Refuse a model setting that architecture ``model`` does not read, naming its flag."""
+    from editfollower.config import ARCHITECTURE_OPTIONS, ModelConfig, flag_name
+
+    for name, value in settings.get("model", {}).items():
+        default = ModelConfig.__dataclass_fields__[name].default
+        if value != default and model not in ARCHITECTURE_OPTIONS.get(name, (model,)):
+            *rest, last = ARCHITECTURE_OPTIONS[name]
+            names = f"{', '.join(rest)} and {last}" if rest else last
+            raise EditFollowerError(f"{flag_name(name)} applies to --model {names} only")
+
+
+def _chosen_preset(args: argparse.Namespace):
+    """``--preset NAME``'s preset, False for ``--no-preset``, True (the cell's) otherwise."""
+    from editfollower.presets import load_preset
+
+    if args.no_preset:
+        return False
+    return load_preset(args.preset) if args.preset else True
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train one model (a baseline with ``--courtesy none``, else an Edit_ model of that psi metric)."""
-    from editfollower.models import ARCHITECTURE_OPTIONS, ModelConfig
-    from editfollower.train import train
+    """Train one model (a baseline with ``--courtesy none``, else an Edit_ model of that psi metric); a preset
+    that warm-starts trains (or reuses) its baseline in ``OUT/baseline`` first."""
+    from editfollower.cli_config import settings_from_args
+    from editfollower.presets import baseline_settings, resolve
 
     courtesy = args.courtesy.lower()
-    _model_names([args.model], [] if courtesy == "none" else [courtesy])
-    flags = (
-        ("--per-event", args.per_event, "idm_per_step"),
-        ("--cah", args.cah, "cah"),
-        ("--knob-branch", args.knob_branch, "knob_branch"),
+    metric = None if courtesy == "none" else courtesy
+    _model_names([args.model], [metric] if metric else [])
+    settings = settings_from_args(args)
+    _check_architecture(args.model, settings)
+    if metric is None and settings.get("model", {}).get("knob_branch"):
+        raise EditFollowerError("--knob-branch is the knob of an Edit_ model: give --courtesy a psi metric")
+    out = Path(args.out)
+    resolved = resolve(
+        args.model, metric, settings, preset=_chosen_preset(args), baseline=str(out / "baseline" / "model.pt")
     )
-    for flag, given, option in flags:
-        if given and args.model not in ARCHITECTURE_OPTIONS[option]:
-            *rest, last = ARCHITECTURE_OPTIONS[option]
-            names = f"{', '.join(rest)} and {last}" if rest else last
-            raise EditFollowerError(f"{flag} applies to --model {names} only")
+    print(f"{resolved.run.model.display_name}: {resolved.describe()}")
     _set_threads(args.threads)
-    options: dict[str, Any] = {"idm_per_step": not args.per_event, "cah": args.cah}
-    if args.hidden is not None:
-        options["hidden"] = args.hidden
-    if args.request is not None:
-        options["request"] = args.request
-    conditioned = courtesy != "none"
-    if args.knob_branch:
-        if not conditioned:
-            raise EditFollowerError("--knob-branch is the knob of an Edit_ model: give --courtesy a psi metric")
-        options["knob_branch"] = args.knob_branch
-    try:
-        model_config = ModelConfig(
-            args.model, conditioned=conditioned, metric=courtesy if conditioned else None, **options
-        )
-    except ValueError as error:
-        raise EditFollowerError(f"--model {args.model}: {error}") from None
-    config = train_config_from_args(args)
     events = _read_store(args.events)
-    result = train(model_config, events, args.out, config, resume=args.resume, progress=not args.quiet)
+    if resolved.warm_start and "warm_start" not in settings.get("train", {}):
+        baseline = resolve(args.model, None, baseline_settings(settings), preset=False)
+        print(f"training its baseline {baseline.run.model.display_name} first (reused if done) -> {out / 'baseline'}")
+        _train_and_say(baseline.run, events, out / "baseline", True, args.quiet)
+    _train_and_say(resolved.run, events, out, args.resume, args.quiet)
+    return 0
+
+
+def _train_and_say(run: Any, events: list, out: Path, resume: bool, quiet: bool) -> None:
+    """Train ``run`` into ``out`` and print what was kept."""
+    from editfollower.train import train
+
+    result = train(run, events, out, resume=resume, progress=not quiet)
     knob = ""
-    if conditioned and config.selection == "knob":
+    if run.model.conditioned and run.train.selection == "knob":
         knob = (
             "knob and comfort aims met on validation, "
             if result.best_shortfall == 0
             else f"knob or comfort aims missed on validation (shortfall {result.best_shortfall:.2f}), "
         )
     print(
-        f"{model_config.display_name}: kept epoch {result.best_epoch} of {result.epochs_run}, {knob}validation loss "
+        f"{run.model.display_name}: kept epoch {result.best_epoch} of {result.epochs_run}, {knob}validation loss "
         f"{result.best_val:.4g}, {result.seconds:.1f} s -> {result.checkpoint}"
     )
-    return 0
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -442,9 +417,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
     """The paper's benchmark: train and evaluate every model over K split seeds, write the tables."""
-    from editfollower.discourtesy import METRICS
+    from editfollower.cli_config import settings_from_args
+    from editfollower.config import METRICS, ModelConfig
     from editfollower.experiments.benchmark import MODEL_NAMES, rebuild_tables, run_benchmark
-    from editfollower.models import ARCHITECTURE_OPTIONS, ModelConfig
+    from editfollower.presets import load_preset, own_options
 
     if args.tables_only:
         files = rebuild_tables(args.out)
@@ -457,26 +433,16 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     _model_names(models, metrics)
     if args.budget_minutes is not None and args.budget_minutes <= 0:
         raise EditFollowerError(f"--budget-minutes must be positive, got {args.budget_minutes:g}")
-    _set_threads(args.threads)
-    options: dict[str, Any] = {}
-    if args.hidden is not None:
-        options["hidden"] = args.hidden
-    if args.request is not None:
-        options["request"] = args.request
-    if args.per_event:
-        options["idm_per_step"] = False
-    if args.cah:
-        options["cah"] = True
-    if args.knob_branch:
-        options["knob_branch"] = args.knob_branch
+    settings = settings_from_args(args)
+    shared = load_preset(args.preset).settings if args.preset else {}
+    if settings.get("model", {}).get("knob_branch"):
         try:  # the options an Edit_LSTM_IDM run would take, checked before any run starts
-            lstm_idm = {k: v for k, v in options.items() if "lstm_idm" in ARCHITECTURE_OPTIONS.get(k, ("lstm_idm",))}
-            ModelConfig("lstm_idm", conditioned=True, metric="headway", **lstm_idm)
+            ModelConfig("lstm_idm", conditioned=True, metric="headway", **own_options("lstm_idm", settings["model"]))
         except ValueError as error:
             raise EditFollowerError(f"--knob-branch: {error}") from None
-    config = train_config_from_args(args, budget_minutes=None)
-    if config.knob_only and not args.warm_start_runs:
+    if settings.get("train", {}).get("knob_only") and not args.warm_start_runs:
         raise EditFollowerError("--knob-only trains the psi weights of a warm start: give --warm-start too")
+    _set_threads(args.threads)
     shard = _shard(args.shard) if args.shard else None
     events = _read_store(args.events)
     run_benchmark(
@@ -486,12 +452,12 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         models=models,
         metrics=metrics,
         budget_minutes=args.budget_minutes,
-        train_config=config,
-        model_options=options,
+        settings=settings,
+        shared=shared,
         progress=not args.quiet,
         shard=shard,
         warm_start=args.warm_start_runs,
-        recipes=None if args.recipes else {},
+        presets=args.presets,
     )
     return 0
 

@@ -35,11 +35,10 @@ import math
 import torch
 from torch import Tensor
 
+from editfollower.config import METRICS, MODES  # the names, torch-free for the command line
 from editfollower.definitions import GAP_FLOOR, MIN_SPEED_FOR_TIME_GAP
 from editfollower.types import Feature
 
-METRICS: tuple[str, ...] = ("speed", "acceleration", "jerk", "headway")
-MODES: tuple[str, ...] = ("magnitude", "paper")
 #: Units of each metric, for tables and plot labels.
 UNITS: dict[str, str] = {"speed": "-", "acceleration": "-", "jerk": "-", "headway": "1/s"}
 #: std/mean of |x| for Gaussian x: the value pure noise gives the acceleration and jerk metrics.

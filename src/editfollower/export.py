@@ -645,10 +645,10 @@ def export_checkpoint(
     """
     _import_onnx()  # before loading: a missing extra is the first thing to tell
     ck = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
-    train = ck.train_config or {}
-    hz = float(train.get("hz", HZ))
-    history = max(1, round(float(train.get("history_s", HISTORY_S)) * hz))
-    horizon = max(1, round(float(train.get("horizon_s", HORIZON_S)) * hz))
+    windows = ck.run_config.windows
+    hz = windows.hz
+    history = max(1, round(windows.history_s * hz))
+    horizon = max(1, round(windows.horizon_s * hz))
     info = {"checkpoint_version": ck.version, "dataset_fingerprint": ck.fingerprint}
     return export_model(
         ck.model, path, dt=1.0 / hz, history_steps=history, horizon_steps=horizon, max_steps=max_steps, info=info

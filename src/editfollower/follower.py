@@ -259,11 +259,11 @@ class Follower:
                 own ``step`` to float rounding, with fewer tensor ops); False: always ``step``.
         """
         ck = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
-        train = ck.train_config or {}
-        hz = float(train.get("hz", HZ))
-        history = max(1, round(float(train.get("history_s", HISTORY_S)) * hz))
+        windows, train = ck.run_config.windows, ck.run_config.train
+        hz = windows.hz
+        history = max(1, round(windows.history_s * hz))
         if refresh_s is None:
-            refresh_s = default_refresh_s(ck.config, float(train.get("horizon_s", HORIZON_S)))
+            refresh_s = default_refresh_s(ck.config, windows.horizon_s)
         if not refresh_s > 0:
             raise EditFollowerError(f"follower: refresh_s must be positive, got {refresh_s}")
         refresh = refresh_steps(refresh_s, hz)
@@ -274,9 +274,9 @@ class Follower:
             refresh_steps=refresh,
             safety=safety,
             fused=fused,
-            anchor=str(train.get("anchor", "recorded")),  # no anchor: a checkpoint from before it (recorded)
-            courtesy_mode=str(train.get("courtesy_mode", "magnitude")),
-            smooth=int(train.get("smooth", 1)),
+            anchor=train.anchor,
+            courtesy_mode=windows.courtesy_mode,
+            smooth=windows.smooth,
         )
 
     # -- the knob ---------------------------------------------------------------------------------------------

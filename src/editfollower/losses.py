@@ -26,6 +26,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
+from editfollower.config import ANCHORS  # what the psi requests of a window are factors of (module docstring)
 from editfollower.discourtesy import discourtesy
 from editfollower.knob import COMFORT_JERK_RATIO_MAX
 from editfollower.physics import Rollout, mean_square_jerk
@@ -37,8 +38,6 @@ COMFORT_ACCELERATION = 4.0  # [m/s^2] |acceleration| above this is penalised
 #: safety (:func:`knob_safety`): braking should start before the gap is short
 DRAC_MAX = 2.0
 SAFETY_WEIGHT = 1.0
-#: What the psi requests of a window are factors of (see the module docstring).
-ANCHORS: tuple[str, ...] = ("history", "recorded")
 
 
 def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:

@@ -5,10 +5,9 @@ Stages, each writing into one run directory:
 1. extract the car-following events (``events.parquet``);
 2. label them with every discourtesy metric (``labels.csv``);
 3. summarise the data set (``summary.txt``, ``summary.png``);
-4. train and evaluate IDM and LSTM_IDM, as baselines and as ``Edit_`` models of the headway knob
-   (:data:`MAIN_JOB_MODELS`, :data:`MAIN_JOB_METRICS`), on one grouped split, with a short time budget shared
-   out by the benchmark (``benchmark/``: checkpoints, evaluations, the paper's tables); the runs go to one
-   worker process per core;
+4. train and evaluate what the ``main`` preset (``configs/main.toml``) names: IDM and LSTM_IDM, as baselines and
+   as ``Edit_`` models of the headway knob, on its split seeds, with its time budget shared out by the benchmark
+   (``benchmark/``: checkpoints, evaluations, the paper's tables); the runs go to one worker process per core;
 5. controllability of every ``Edit_`` model: the psi sweep, its numbers and figures (``controllability/``);
 6. the report: one self-contained HTML file and its Markdown twin (``report.html``, ``report.md``).
 
@@ -36,33 +35,18 @@ from editfollower.data.split import assign_splits
 from editfollower.data.store import read_events, write_events
 from editfollower.errors import EditFollowerError
 from editfollower.experiments.benchmark import BenchmarkResult, combine_shards, plan_runs, run_benchmark
-from editfollower.experiments.recipes import COMFORT_TERMS
 from editfollower.files import atomic_write
+from editfollower.presets import Preset, Settings, load_preset
 from editfollower.summary import format_summary, plot_summary, summarize
-from editfollower.train import TrainConfig
 
-#: Training wall time of the pipeline [min]: the README's main command must finish in 15 min on two cores.
-DEFAULT_BUDGET_MINUTES = 11.0
 STAGES = 6
+#: The preset that says what the main job trains (models, metrics, seeds, budget and the shared settings).
+MAIN_PRESET = "main"
 
-#: What the main job trains: IDM and LSTM_IDM, each as a baseline and as an Edit_ model of the headway knob (four
-#: runs, one IDM parameter set per event for LSTM_IDM). Headway is the knob that behaves like an ACC setting (it
-#: moves the time gap); Edit_IDM is the reference every Edit_LSTM_IDM is judged against at equal requests. On
-#: two cores these train to convergence within the budget; the knobs of the paper's metrics (speed,
-#: acceleration, jerk) and the other architectures are `editfollower benchmark`'s (docs/results.md).
-MAIN_JOB_MODELS: tuple[str, ...] = ("idm", "lstm_idm")
-MAIN_JOB_METRICS: tuple[str, ...] = ("headway",)
-#: LSTM_IDM with one IDM parameter set per event: on the bundled data it beat IDM where the per-step variant lost
-#: to it and kept its headway knob at no cost at factor 1. Every IDM-driven model drives the ACC model (``cah``):
-#: with the plain IDM a longer time gap started with braking at the 8 m/s^2 bound (docs/results.md).
-MAIN_JOB_MODEL_OPTIONS: dict[str, Any] = {"idm_per_step": False, "cah": True}
-#: Training settings of the main job besides TrainConfig's defaults: the Edit_ models' comfort terms on. The jerk
-#: term (weight 10 on the mean square jerk [m^2/s^6] of every rollout) brought Edit_LSTM_IDM's largest sweep jerk
-#: within 1.5x its baseline's; without it the wider knobs of some seeds drove twice as jerky (docs/results.md).
-MAIN_JOB_TRAIN_OPTIONS: dict[str, Any] = dict(COMFORT_TERMS)
-#: Grouped split seeds: the test split of one seed holds about 11 events, so one seed's figures are noisy and the
-#: report's verdict gives each figure's spread over the seeds.
-MAIN_JOB_SEEDS = 3
+
+def main_job() -> Preset:
+    """The main job's preset (``configs/main.toml``)."""
+    return load_preset(MAIN_PRESET)
 
 
 def default_workers() -> int:
@@ -77,29 +61,29 @@ def _train_shard(
     seed: int,
     seeds: int,
     shard: tuple[int, int],
-    train_config: TrainConfig | None = None,
-    model_options: dict[str, Any] | None = None,
+    settings: Settings | None = None,
 ) -> BenchmarkResult:
-    """One worker process: its share of the benchmark runs, with one torch thread."""
+    """One worker process: its share of the benchmark runs, with one torch thread; ``settings`` over the main
+    job's."""
     import torch
 
     torch.set_num_threads(1)
     events = read_events(events_path)
     tag = f"[worker {shard[0] + 1}/{shard[1]}]"
+    job = main_job()
     return run_benchmark(
         events,
         out,
         seeds=seeds,
-        models=list(MAIN_JOB_MODELS),
-        metrics=list(MAIN_JOB_METRICS),
+        models=list(job.job["models"]),
+        metrics=list(job.job["metrics"]),
         budget_minutes=budget_minutes,
         progress=False,
         log=lambda line: print(f"      {tag} {line}", flush=True),
         shard=shard,
         first_seed=seed,
-        train_config=train_config,
-        model_options={**MAIN_JOB_MODEL_OPTIONS, **(model_options or {})},
-        recipes={},  # the benchmark's recipes were measured on its per-step models, not on the main job's
+        settings=settings,
+        shared=job.settings,  # no benchmark preset fits its architectures (per-event, ACC model)
     )
 
 
@@ -159,30 +143,30 @@ def _called_from_cli() -> bool:
 def run_pipeline(
     out: Path,
     seed: int = 0,
-    seeds: int = MAIN_JOB_SEEDS,
+    seeds: int | None = None,
     progress: bool = True,
-    budget_minutes: float = DEFAULT_BUDGET_MINUTES,
+    budget_minutes: float | None = None,
     workers: int | None = None,
     train: bool = True,
-    train_config: TrainConfig | None = None,
-    model_options: dict[str, Any] | None = None,
+    settings: Settings | None = None,
 ) -> dict[str, Path]:
     """Run every stage on the bundled FHWA data into ``out``; returns the files written by name.
 
     Args:
         out: run directory (created; an existing one is resumed: finished training runs are kept).
         seed: the first grouped split seed (also the weights' seed); the label and summary stages use it.
-        seeds: split seeds ``seed`` ... ``seed + seeds - 1`` trained and evaluated.
+        seeds: split seeds ``seed`` ... ``seed + seeds - 1`` trained and evaluated (None: the main preset's).
         progress: progress bars.
-        budget_minutes: training wall time [min] for all the runs together.
+        budget_minutes: training wall time [min] for all the runs together (None: the main preset's).
         workers: training processes (default: one per core, at most two).
         train: False stops after the summary (stages 1-3).
-        train_config: a :class:`~editfollower.train.TrainConfig` for every run (default: its defaults with
-            :data:`MAIN_JOB_TRAIN_OPTIONS`).
-        model_options: extra ModelConfig fields for every model, over :data:`MAIN_JOB_MODEL_OPTIONS` (e.g.
-            ``{"hidden": 8}`` for a quick check).
+        settings: explicit settings of every run over the main preset's, nested by section (e.g.
+            ``{"model": {"hidden": 8}}`` for a quick check).
     """
     start = time.perf_counter()
+    job = main_job().job
+    seeds = job["seeds"] if seeds is None else seeds
+    budget_minutes = job["budget_minutes"] if budget_minutes is None else budget_minutes
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     workers = workers or default_workers()
@@ -244,8 +228,7 @@ def run_pipeline(
             budget_minutes,
             workers,
             stages,
-            train_config or TrainConfig(**MAIN_JOB_TRAIN_OPTIONS),
-            model_options,
+            settings,
         )
     )
     stage_done("train and evaluate")
@@ -277,19 +260,19 @@ def _train_and_evaluate(
     budget_minutes: float,
     workers: int,
     stages: int,
-    train_config: TrainConfig | None = None,
-    model_options: dict[str, Any] | None = None,
+    settings: Settings | None = None,
 ) -> dict[str, Path]:
     """Stage 4: the benchmark of split seeds ``seeds`` (first, count), its runs split over ``workers``
     processes, then its tables."""
     bench = out / "benchmark"
-    n_runs = len(plan_runs(MAIN_JOB_MODELS, MAIN_JOB_METRICS, seeds=seeds[1]))
+    job = main_job().job
+    n_runs = len(plan_runs(job["models"], job["metrics"], seeds=seeds[1]))
     print(
         f"[4/{stages}] train and evaluate IDM, LSTM_IDM and their Edit_ models of the headway knob on {seeds[1]} split"
         f" seed{'s' if seeds[1] > 1 else ''} ({n_runs} runs), {budget_minutes:g} min budget, {workers} worker"
         f" process{'es' if workers > 1 else ''}"
     )
-    extra = (train_config, model_options)
+    extra = (settings,)
     if workers == 1:
         parts = [_train_shard(str(events_path), str(bench), budget_minutes, *seeds, (0, 1), *extra)]
     else:

@@ -2,7 +2,8 @@
 
 A run directory holds ``model.pt`` (the best checkpoint so far), ``last.pt`` (the state at the end of the last
 finished epoch: weights, optimizer, early-stopping counters, the log and the time used) and ``log.csv`` (one row
-per epoch); :mod:`editfollower.train` writes them. A resume with another model or training config, or other
+per epoch); :mod:`editfollower.train` writes them, and ``config.toml``, the run's resolved configuration
+(:class:`~editfollower.config.RunConfig`). A resume with another model, training or window config, or other
 events, is refused; only the stopping rules (:data:`RESUMABLE_KEYS`) may change.
 """
 
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from editfollower.checkpoint import read_payload
+from editfollower.config import RunConfig, load_run_config, toml_text
 from editfollower.errors import EditFollowerError
 from editfollower.files import atomic_write
 
@@ -47,6 +49,15 @@ LOG_COLUMNS = (
 #: Training settings a resume may change: they decide when to stop, not the numbers of any epoch.
 RESUMABLE_KEYS = frozenset({"epochs", "patience", "budget_minutes"})
 RUN_FILES = ("model.pt", "last.pt", "log.csv")
+#: The run's resolved configuration, beside its files.
+CONFIG_FILE = "config.toml"
+
+
+def write_run_config(path: Path, run: RunConfig, header: str = "") -> Path:
+    """Write ``run`` as TOML (``[model]``, ``[train]``, ``[windows]``; ``--config`` reads it back) atomically."""
+    note = header or "The resolved configuration of this run (editfollower train --config reads it)."
+    text = toml_text(run.to_dict(), note)
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"), ".toml")
 
 
 @dataclass
@@ -131,13 +142,17 @@ def resume_problems(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
             f"other events (dataset fingerprint {str(saved.get('fingerprint'))[:12]} there, "
             f"{meta['fingerprint'][:12]} here)"
         )
-    for name, skip in (("model_config", frozenset()), ("train_config", RESUMABLE_KEYS)):
-        old, new = saved.get(name) or {}, meta[name]
+    try:  # a last.pt from before the run configuration: its model and training config, read as a checkpoint's
+        stored = load_run_config(saved).to_dict()
+    except EditFollowerError:
+        stored = {}
+    for name, skip in (("model", frozenset()), ("train", RESUMABLE_KEYS), ("windows", frozenset())):
+        old, new = stored.get(name) or {}, meta["run_config"][name]
         keys = sorted((set(old) | set(new)) - skip)
         show = lambda values, k: repr(values[k]) if k in values else "(unset)"  # noqa: E731
         diff = [f"{k}: {show(old, k)} there, {show(new, k)} here" for k in keys if old.get(k) != new.get(k)]
         if diff:
-            problems.append(f"another {name.replace('_', ' ')} ({'; '.join(diff)})")
+            problems.append(f"another {name} config ({'; '.join(diff)})")
     return problems
 
 
@@ -179,6 +194,6 @@ def open_run(out: Path, resume: bool, meta: dict[str, Any]) -> tuple[str, Any]:
 
 def remove_stale_temporaries(out: Path) -> None:
     """Delete temporary files that a killed write of ours left behind (never anything else)."""
-    for name in RUN_FILES:
+    for name in (*RUN_FILES, CONFIG_FILE):
         for tmp in out.glob(f".{name}.*.tmp*"):
             tmp.unlink(missing_ok=True)

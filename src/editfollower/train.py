@@ -50,153 +50,39 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
 
 from editfollower.checkpoint import checkpoint_payload, dataset_fingerprint, save_checkpoint
+from editfollower.config import RunConfig, TrainConfig, WindowConfig
 from editfollower.data.split import split_events
 from editfollower.distributed import agree, broadcast_object, init_distributed, shard
 from editfollower.errors import DataError, EditFollowerError
 from editfollower.knob import comfort_gap, knob_shortfall
-from editfollower.losses import ANCHORS, LossTerms, batch_loss, request_anchor
+from editfollower.losses import LossTerms, batch_loss, request_anchor
 from editfollower.metrics import baseline_rms_jerk, sweep
-from editfollower.models import CarFollowingModel, ModelConfig, build_model
-from editfollower.run_dir import TrainState, open_run, remove_stale_temporaries, write_log
+from editfollower.models import CarFollowingModel, build_model
+from editfollower.run_dir import (
+    CONFIG_FILE,
+    TrainState,
+    open_run,
+    remove_stale_temporaries,
+    write_log,
+    write_run_config,
+)
 from editfollower.types import Event
 from editfollower.warm_start import load_baseline, train_knob_only, warm_start
-from editfollower.windows import HISTORY_S, HORIZON_S, HZ, Normalization, WindowBatch, make_windows
+from editfollower.windows import Normalization, WindowBatch, make_windows
+
+__all__ = ["TrainConfig", "TrainResult", "prepare_windows", "train", "training_loss", "validation_knob"]
 
 #: The loss terms of :class:`~editfollower.losses.LossTerms`, in a fixed order for reductions across ranks.
 TERMS = ("total", "speed", "spacing", "courtesy", "courtesy_extra", "safety", "knob")
-#: How the kept checkpoint is chosen (see the module docstring).
-SELECTIONS = ("knob", "loss")
 #: The validation sweep's figures in the per-epoch log (NaN where no sweep runs).
 VALIDATION_KNOB_FIGURES = ("sweep_spearman", "wrong_way", "behaved_ratio", "knob_shortfall", "comfort_shortfall")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Everything that decides a training run's numbers (stored in every checkpoint).
-
-    Attributes:
-        epochs: most epochs. batch_size: windows per optimizer step (the global batch under torchrun).
-        lr: network learning rate (IDM parameter heads learn 10x faster). grad_clip: gradient-norm bound.
-        patience: epochs without validation improvement before stopping (15: the validation split is small and
-        noisy, and the knob keeps improving after the recorded-request loss levels off). seed: weights, shuffling
-        and requests.
-        split_seed: the grouped split. alpha: courtesy weight. request_range: factors around the recorded psi for
-        extra requests. extra_requests: extra requests per window (0 = the paper's recipe alone; each costs
-        one more rollout per window). stride_s:
-        training window stride [s]. hz, history_s, horizon_s: window definition. courtesy_mode, smooth: psi
-        options. budget_minutes: stop starting new epochs after this much training wall time (None: no limit;
-        a time limit is not reproducible across machines). device: ``cpu`` or ``cuda`` (under torchrun each
-        rank takes ``cuda:LOCAL_RANK``). max_windows: cap on training windows (None: all; for quick runs).
-        knob_weight: weight of the knob term of :func:`~editfollower.losses.batch_loss` (behaved psi must move
-        from the recorded request's rollout by what the request moved; 0 = the paper's recipe). rank_weight:
-        weight of the direction hinge of the same function (an extra request must move behaved psi at least half
-        as far as it moved the request, in its direction; 0 = off). selection: how the kept checkpoint is
-        chosen: ``knob`` (validation loss inflated by the knob's and comfort's shortfall on a validation sweep;
-        baselines by loss) or ``loss`` (validation loss alone); see the module docstring. anchor: what an
-        ``Edit_`` model's requests are factors of: ``history`` (the calibrated psi of each window's history,
-        leak-free) or ``recorded`` (the recorded horizon psi, the paper's recipe); a stored config without it was
-        ``recorded``.
-        warm_start: path of a trained baseline's ``model.pt`` (same architecture, events and training windows) an
-        ``Edit_`` model starts from (:func:`~editfollower.warm_start.warm_start`: the baseline at every request);
-        None: a fresh initialisation. A config, not an argument of :func:`train`, because it decides the numbers.
-        comfort_weight: weight of the knob settings' comfort term (:func:`~editfollower.losses.jerk_excess`:
-        an extra request's rollout at most ``knob.COMFORT_JERK_RATIO_MAX`` times as jerky as its factor-1
-        rollout; 0 = off). jerk_weight: weight of the mean square jerk of every rollout of the batch, a
-        baseline's as well as an ``Edit_`` model's (:func:`~editfollower.physics.mean_square_jerk`, [m^2/s^6];
-        0 = off). knob_only: with
-        ``warm_start`` only: only the psi weights learn (:func:`~editfollower.warm_start.train_knob_only`), so a
-        relative model drives exactly as its baseline at factor 1. knob_safety_weight: weight of the extra
-        requests' safety per window (:func:`~editfollower.losses.knob_safety`, with late braking; 0 = off).
-    """
-
-    epochs: int = 30
-    batch_size: int = 128
-    lr: float = 1e-3
-    grad_clip: float = 1.0
-    patience: int = 15
-    seed: int = 0
-    split_seed: int = 0
-    alpha: float = 10.0
-    request_range: tuple[float, float] = (0.5, 1.5)
-    extra_requests: int = 5
-    stride_s: float = 1.0
-    hz: float = HZ
-    history_s: float = HISTORY_S
-    horizon_s: float = HORIZON_S
-    courtesy_mode: str = "magnitude"
-    smooth: int = 1
-    budget_minutes: float | None = None
-    device: str = "cpu"
-    max_windows: int | None = None
-    knob_weight: float = 10.0
-    rank_weight: float = 10.0
-    selection: str = "knob"
-    anchor: str = "history"
-    warm_start: str | None = None
-    comfort_weight: float = 0.0
-    jerk_weight: float = 0.0
-    knob_only: bool = False
-    knob_safety_weight: float = 0.0
-
-    #: Settings that only an ``Edit_`` model's training reads (a baseline's loss has no psi, and it always keeps
-    #: the epoch of lowest validation loss).
-    EDIT_ONLY: ClassVar[tuple[str, ...]] = (
-        "alpha",
-        "request_range",
-        "extra_requests",
-        "knob_weight",
-        "rank_weight",
-        "selection",
-        "anchor",
-        "warm_start",
-        "comfort_weight",
-        "knob_only",
-        "knob_safety_weight",
-    )
-    #: Settings that weight a loss term: a negative one would train the model to seek what the term penalises.
-    LOSS_WEIGHTS: ClassVar[tuple[str, ...]] = (
-        "alpha",
-        "knob_weight",
-        "rank_weight",
-        "comfort_weight",
-        "jerk_weight",
-        "knob_safety_weight",
-    )
-
-    def __post_init__(self) -> None:
-        for name in self.LOSS_WEIGHTS:
-            weight = getattr(self, name)
-            if not (math.isfinite(weight) and weight >= 0):
-                flag = "--" + name.replace("_", "-")
-                raise EditFollowerError(f"{name} ({flag}) must be a finite number >= 0 (a loss weight), got {weight:g}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly form."""
-        data = dataclasses.asdict(self)
-        data["request_range"] = list(self.request_range)
-        return data
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """Inverse of :meth:`to_dict` (unknown keys are an error; a dict from before the anchor existed was
-        trained on the recorded psi)."""
-        data = dict(data)
-        data.setdefault("anchor", "recorded")
-        data.setdefault("warm_start", None)
-        data.setdefault("comfort_weight", 0.0)  # a dict from before the comfort terms trained without them
-        data.setdefault("jerk_weight", 0.0)
-        data.setdefault("knob_only", False)
-        data.setdefault("knob_safety_weight", 0.0)
-        if "request_range" in data:
-            data["request_range"] = tuple(data["request_range"])
-        return cls(**data)
 
 
 @dataclass(frozen=True)
@@ -242,9 +128,12 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def prepare_windows(events: Sequence[Event], config: TrainConfig) -> tuple[WindowBatch, WindowBatch, WindowBatch]:
+def prepare_windows(
+    events: Sequence[Event], config: TrainConfig, windows: WindowConfig | None = None
+) -> tuple[WindowBatch, WindowBatch, WindowBatch]:
     """(training windows with the stride, validation windows: each event's first window, validation windows with
-    the stride: what the knob sweep of :func:`validation_knob` runs on)."""
+    the stride: what the knob sweep of :func:`validation_knob` runs on); ``windows`` None: the defaults."""
+    windows = windows or WindowConfig()
     parts = split_events(events, config.split_seed)
     if not parts["train"] or not parts["val"]:
         raise DataError(
@@ -252,18 +141,18 @@ def prepare_windows(events: Sequence[Event], config: TrainConfig) -> tuple[Windo
             "validation events; training needs both (more events, or another --split-seed)"
         )
     options = dict(
-        hz=config.hz,
-        history_s=config.history_s,
-        horizon_s=config.horizon_s,
-        mode=config.courtesy_mode,
-        smooth=config.smooth,
+        hz=windows.hz,
+        history_s=windows.history_s,
+        horizon_s=windows.horizon_s,
+        mode=windows.courtesy_mode,
+        smooth=windows.smooth,
     )
-    train = make_windows(parts["train"], stride_s=config.stride_s, **options)
+    train = make_windows(parts["train"], stride_s=windows.stride_s, **options)
     if config.max_windows is not None and len(train) > config.max_windows:
         keep = torch.randperm(len(train), generator=torch.Generator().manual_seed(config.seed))[: config.max_windows]
         train = train.select(keep.sort().values)
     val = make_windows(parts["val"], stride_s=None, **options)
-    val_strided = make_windows(parts["val"], stride_s=config.stride_s, **options)
+    val_strided = make_windows(parts["val"], stride_s=windows.stride_s, **options)
     return train, val, val_strided
 
 
@@ -276,10 +165,16 @@ def _generator(*seeds: int) -> torch.Generator:
 
 
 def training_loss(
-    model: torch.nn.Module, batch: WindowBatch, config: TrainConfig, generator: torch.Generator | None
+    model: torch.nn.Module,
+    batch: WindowBatch,
+    config: TrainConfig,
+    generator: torch.Generator | None,
+    windows: WindowConfig | None = None,
 ) -> LossTerms:
     """The loss the trainer optimises on one batch of B windows: :func:`~editfollower.losses.batch_loss` with
-    every setting taken from ``config`` (the one place that maps the one onto the other)."""
+    every setting taken from ``config`` and the psi options from ``windows`` (None: the defaults); the one place
+    that maps the one onto the other."""
+    windows = windows or WindowConfig()
     return batch_loss(
         model,
         batch,
@@ -287,8 +182,8 @@ def training_loss(
         request_range=config.request_range,
         extra_requests=config.extra_requests,
         generator=generator,
-        mode=config.courtesy_mode,
-        smooth=config.smooth,
+        mode=windows.courtesy_mode,
+        smooth=windows.smooth,
         knob_weight=config.knob_weight,
         rank_weight=config.rank_weight,
         anchor=config.anchor,
@@ -299,7 +194,7 @@ def training_loss(
 
 
 def _loss_sums(
-    model: CarFollowingModel, windows: WindowBatch, config: TrainConfig, batch_size: int = 1024
+    model: CarFollowingModel, windows: WindowBatch, run: RunConfig, batch_size: int = 1024
 ) -> tuple[dict[str, float], int]:
     """(sum over windows of each loss term, number of windows), without gradients.
 
@@ -311,7 +206,8 @@ def _loss_sums(
     with torch.no_grad():
         for start in range(0, len(windows), batch_size):
             part = windows.select(slice(start, start + batch_size))
-            terms = training_loss(model, part, config, _generator(config.seed, -1, start)).detached()
+            generator = _generator(run.train.seed, -1, start)
+            terms = training_loss(model, part, run.train, generator, run.windows).detached()
             for k in TERMS:
                 sums[k] += terms[k] * len(part)
     return sums, len(windows)
@@ -327,14 +223,20 @@ def _read_baseline(config: TrainConfig, fingerprint: str) -> tuple[str, Any]:
 
 
 def validation_knob(
-    model: CarFollowingModel, windows: WindowBatch, config: TrainConfig, comfort_reference: float | None = None
+    model: CarFollowingModel,
+    windows: WindowBatch,
+    config: TrainConfig,
+    comfort_reference: float | None = None,
+    options: WindowConfig | None = None,
 ) -> dict[str, float]:
     """The controllability sweep of a conditioned model on ``windows`` (psi = each window's anchor request, the one
     ``config.anchor`` trains with, times each factor): its Spearman, wrong-way fraction, behaved ratio and knob
     shortfall, and its comfort shortfall (:func:`~editfollower.knob.comfort_gap`, against ``comfort_reference``,
-    a baseline's pooled RMS jerk on ``windows`` [m/s^3], where given)."""
+    a baseline's pooled RMS jerk on ``windows`` [m/s^3], where given); ``options``: the psi options (None: the
+    defaults)."""
     metric = model.config.metric
-    mode, smooth = config.courtesy_mode, config.smooth
+    options = options or WindowConfig()
+    mode, smooth = options.courtesy_mode, options.smooth
     base = request_anchor(model, windows, config.anchor, mode, smooth)
     summary = sweep(model, windows, base, metric, mode=mode, smooth=smooth)
     figures = summary.summary()
@@ -373,7 +275,7 @@ def _run_batches(
     model: torch.nn.Module,
     windows: WindowBatch,
     optimizer: torch.optim.Optimizer,
-    config: TrainConfig,
+    run: RunConfig,
     epoch: int,
     where: tuple[int, int, torch.device],
     title: str,
@@ -385,6 +287,7 @@ def _run_batches(
     ``where`` is (rank, world size, device). Returns the sum of each loss term over the steps, and the steps.
     """
     rank, world, device = where
+    config = run.train
     order = torch.randperm(len(windows), generator=_generator(config.seed, epoch)).to(device)
     model.train()
     sums = dict.fromkeys(TERMS, 0.0)
@@ -400,7 +303,8 @@ def _run_batches(
         index = shard(order[i * config.batch_size : (i + 1) * config.batch_size], rank, world)
         if len(index) == 0:  # fewer windows left than ranks: every rank skips it alike
             continue
-        terms = training_loss(model, windows.select(index), config, _generator(config.seed, epoch, i, rank))
+        generator = _generator(config.seed, epoch, i, rank)
+        terms = training_loss(model, windows.select(index), config, generator, run.windows)
         optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
@@ -455,7 +359,7 @@ def _save_epoch(
     core: CarFollowingModel,
     optimizer: torch.optim.Optimizer,
     state: TrainState,
-    config: TrainConfig,
+    run: RunConfig,
     meta: dict[str, Any],
     extra: dict[str, Any],
     improved: bool,
@@ -465,11 +369,11 @@ def _save_epoch(
     The order matters: model.pt before last.pt, so a last.pt never points at a best epoch model.pt lacks.
     """
     if improved:
-        save_checkpoint(out / "model.pt", checkpoint_payload(core, config.to_dict(), meta["fingerprint"], extra))
+        save_checkpoint(out / "model.pt", checkpoint_payload(core, run, meta["fingerprint"], extra))
     resume_state = {"meta": meta, "optimizer": optimizer.state_dict(), "state": dataclasses.asdict(state)}
     save_checkpoint(
         out / "last.pt",
-        checkpoint_payload(core, config.to_dict(), meta["fingerprint"], {**extra, "resume": resume_state}),
+        checkpoint_payload(core, run, meta["fingerprint"], {**extra, "resume": resume_state}),
     )
     write_log(out / "log.csv", state.log)
 
@@ -563,22 +467,22 @@ def _record_epoch(
 
 
 def train(
-    model_config: ModelConfig,
+    run: RunConfig,
     events: Sequence[Event],
     out: str | Path,
-    config: TrainConfig | None = None,
     *,
     resume: bool = False,
     progress: bool = True,
     on_step: Callable[[int, int], None] | None = None,
 ) -> TrainResult:
-    """Train a model on the training split of ``events``; files go to ``out``.
+    """Train the model of ``run`` on the training split of ``events``; files go to ``out``.
 
     Args:
-        model_config: the architecture (``Edit_`` models need ``conditioned=True`` and a metric).
-        events: every event; the grouped split (``config.split_seed``) picks training and validation ones.
-        out: run directory (refused if it already holds a run, unless ``resume``).
-        config: training settings (default :class:`TrainConfig`).
+        run: the architecture (``Edit_`` models need ``conditioned=True`` and a metric), the training settings
+            and the windows.
+        events: every event; the grouped split (``run.train.split_seed``) picks training and validation ones.
+        out: run directory (refused if it already holds a run, unless ``resume``); ``config.toml`` in it records
+            ``run``.
         resume: continue from ``out/last.pt`` (refused if it was made with another config or other data; starts
             afresh if no epoch had finished).
         progress: show a progress bar with the running losses (rank 0 only).
@@ -589,28 +493,22 @@ def train(
         EditFollowerError: a missing CUDA device, a run directory in use, a resume that does not match, or a
         loss that became NaN or infinite.
     """
-    config = config or TrainConfig()
-    if config.selection not in SELECTIONS:
-        raise EditFollowerError(f"unknown selection {config.selection!r}; choose one of {', '.join(SELECTIONS)}")
-    if config.anchor not in ANCHORS:
-        raise EditFollowerError(f"unknown psi anchor {config.anchor!r}; choose one of {', '.join(ANCHORS)}")
-    if config.warm_start is not None and not model_config.conditioned:
-        raise EditFollowerError("a warm start is for Edit_ models (a baseline starts afresh)")
-    if config.knob_only and model_config.conditioned and config.warm_start is None:
-        raise EditFollowerError("knob_only trains the psi weights of a warm start: give warm_start too")
+    model_config, config = run.model, run.train
     out = Path(out)
     device = resolve_device(config.device)
     rank, world, device = init_distributed(device)
     torch.manual_seed(config.seed)
-    train_windows, val_windows, sweep_windows = prepare_windows(events, config)
+    train_windows, val_windows, sweep_windows = prepare_windows(events, config, run.windows)
     fingerprint = dataset_fingerprint(events)
-    normalization = Normalization.fit(train_windows, config.courtesy_mode, config.smooth)
+    normalization = Normalization.fit(train_windows, run.windows.courtesy_mode, run.windows.smooth)
     model = build_model(model_config, normalization).to(device)
     optimizer = torch.optim.Adam(model.parameter_groups(config.lr))
     last_path, best_path = out / "last.pt", out / "model.pt"
-    meta = {"model_config": model_config.to_dict(), "train_config": config.to_dict(), "fingerprint": fingerprint}
+    meta = {"run_config": run.to_dict(), "fingerprint": fingerprint}
 
     state = _start_run(out, resume, meta, model, optimizer, config, (rank, world, device), sweep_windows)
+    if rank == 0:
+        write_run_config(out / CONFIG_FILE, run)
     if config.knob_only and model_config.conditioned:
         train_knob_only(model)
 
@@ -628,12 +526,12 @@ def train(
         torch.manual_seed(config.seed * 100_003 + epoch)  # dropout and anything else drawing from torch's RNG
         title = f"{model_config.display_name} epoch {epoch + 1}/{config.epochs}"
         sums, steps = _run_batches(
-            model, train_windows, optimizer, config, epoch, (rank, world, device), title, progress, on_step
+            model, train_windows, optimizer, run, epoch, (rank, world, device), title, progress, on_step
         )
-        val_sums, val_count = _loss_sums(core, val_share, config)
+        val_sums, val_count = _loss_sums(core, val_share, run)
         knob = dict.fromkeys(VALIDATION_KNOB_FIGURES, math.nan)
         if check_knob and rank == 0:  # every strided validation window at once; rank 0's figures decide for all
-            knob = validation_knob(core, sweep_windows, config, state.comfort_reference)
+            knob = validation_knob(core, sweep_windows, config, state.comfort_reference, run.windows)
         train_mean, val, knob, seconds = _epoch_means(
             sums, steps, val_sums, val_count, knob, time.perf_counter() - epoch_start, (rank, world, device)
         )
@@ -646,7 +544,7 @@ def train(
         row, improved = _record_epoch(state, train_mean, val, knob, shortfall, seconds)
         if rank == 0:
             extra = {"best_epoch": state.best_epoch, "val": val}
-            _save_epoch(out, core, optimizer, state, config, meta, extra, improved)
+            _save_epoch(out, core, optimizer, state, run, meta, extra, improved)
             if progress:
                 tqdm.write(_epoch_line(model_config.display_name, row, val, knob if check_knob else None))
     if world > 1:

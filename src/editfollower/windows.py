@@ -17,12 +17,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from editfollower.config import HISTORY_S, HORIZON_S, HZ  # the window's one definition, torch-free
 from editfollower.discourtesy import METRICS, MODES, discourtesy, history_psi
 from editfollower.types import Event
 
-HZ = 10.0  # [1/s] default model rate
-HISTORY_S = 4.0  # [s]
-HORIZON_S = 11.0  # [s]
 ARRAYS = ("gap", "v_follower", "v_leader", "a_follower", "a_leader")
 
 

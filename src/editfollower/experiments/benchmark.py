@@ -38,10 +38,11 @@ Choices:
   (:func:`~editfollower.warm_start.warm_start`), which the plan trains first; the path goes into the run's
   TrainConfig. Under shards, an ``Edit_`` run whose baseline another shard trains waits for it (the plan's order
   makes every wait one on an earlier run, so shards never wait on each other in a circle).
-- Recipes (:data:`~editfollower.experiments.recipes.RECIPES`): the leak-free runs of a model whose aims the
-  shared settings miss train with that model's measured recipe on top of them (a warm start included);
-  ``recipes={}`` trains every run with the shared settings. A baseline takes no jerk term from the shared
-  settings (the comfort terms are the ``Edit_`` runs'), only from its recipe.
+- Presets (:mod:`editfollower.presets`, ``configs/benchmark/*.toml``): each leak-free ``Edit_`` run built as its
+  cell's preset was measured on trains with it (a warm start included), under the invocation's explicit
+  settings, which win (``benchmark.md`` lists each run's resolved configuration and what overrode a preset);
+  ``presets=False`` trains every run with the shared settings. A baseline takes no jerk term from the shared
+  settings (the comfort terms are the ``Edit_`` runs').
 """
 
 from __future__ import annotations
@@ -64,12 +65,12 @@ from editfollower.errors import DataError, EditFollowerError
 from editfollower.experiments.claims import CLAIM_FILE, claim_run, release_run
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
 from editfollower.experiments.jsonfiles import read_json, write_json
-from editfollower.experiments.recipes import RECIPES, Recipe, recipe_for
 from editfollower.experiments.records import RESULTS_JSON, Results, read_results, write_results
-from editfollower.models import ARCHITECTURE_OPTIONS, MODELS, ModelConfig
+from editfollower.models import MODELS
+from editfollower.presets import Resolved, Settings, baseline_settings, differences, merge, resolve
 from editfollower.run_dir import aims_reached, read_log
 from editfollower.tables import ARCHITECTURES
-from editfollower.train import TrainConfig, train
+from editfollower.train import RunConfig, TrainConfig, load_run_config, train
 from editfollower.types import Event
 
 #: How the line of ``benchmark.md`` on the invocation's time begins (:func:`rebuild_tables` replaces it).
@@ -126,9 +127,10 @@ class Setup:
     Attributes:
         runs: runs in the plan (every shard's). seeds: K. events: events given. fingerprint: their
         :func:`~editfollower.checkpoint.dataset_fingerprint`. models, metrics: as asked. budget_minutes: wall
-        time [min] (None: no limit). shared_config: the TrainConfig settings every run shares. model_options:
-        extra ModelConfig fields. warm_start: Edit_ runs start from their same-seed baseline. recipes: the
-        ``Edit_`` models that train with their own recipe, each ``"Edit_LSTM (headway): warm start, ..."``.
+        time [min] (None: no limit). shared_config: the settings every run shares (a job's under the explicit
+        ones, nested by section). model_options: unused, kept empty (the model settings are in shared_config).
+        warm_start: Edit_ runs start from their same-seed baseline. configs: every run's resolved configuration,
+        one line per (architecture, metric): ``"Edit_LSTM (headway): preset ..., train.lr=0.003, ..."``.
     """
 
     runs: int
@@ -141,7 +143,7 @@ class Setup:
     shared_config: dict[str, Any]
     model_options: dict[str, Any]
     warm_start: bool = False
-    recipes: tuple[str, ...] = ()
+    configs: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -171,9 +173,10 @@ class BenchmarkResult:
             f"{self.evaluated} evaluated, {self.skipped} skipped; "
             f"training time summed over all runs: {train_minutes:.1f} min.",
             f"Shared training config: {json.dumps(s.shared_config)}",
-            f"Model options: {json.dumps(s.model_options) if s.model_options else 'defaults'}",
             f"Edit_ runs start from: {'their same-seed baseline (warm start)' if s.warm_start else 'a fresh init'}",
-            *(f"Recipe of {line}" for line in s.recipes),
+            "Each run's resolved configuration (fields that differ from the defaults; seed and split_seed are the"
+            " run's split seed, budget_minutes its share):",
+            *(f"- {line}" for line in s.configs),
         )
         title = f"Benchmark: {s.runs} runs, {s.seeds} grouped split seeds, {s.events} events"
         return Results(tuple(self.records), title, about)
@@ -236,11 +239,11 @@ def epoch_costs(out: str | Path) -> Callable[[str, bool], float]:
     for log_path in Path(out).glob("runs/seed*/*/log.csv"):
         spec = log_path.parent / "run.json"
         try:
-            model = json.loads(spec.read_text())["model_config"]
-        except (OSError, KeyError, ValueError):
+            model = load_run_config(json.loads(spec.read_text()), spec).model
+        except (OSError, ValueError):
             continue  # a run being written or foreign files: no measurement
         seconds = [row["seconds"] for row in read_log(log_path) if math.isfinite(row["seconds"])]
-        samples.setdefault((model["name"], bool(model["conditioned"])), []).extend(seconds)
+        samples.setdefault((model.name, model.conditioned), []).extend(seconds)
     measured = {kind: float(np.mean(v)) for kind, v in samples.items() if v}
     ratios = [measured[k] / EPOCH_SECONDS[k] for k in measured if k in EPOCH_SECONDS]
     scale = float(np.median(ratios)) if ratios else 1.0
@@ -275,7 +278,7 @@ def _read_json(path: Path) -> dict[str, Any]:
         raise EditFollowerError(f"{error}; delete it to redo this run") from None
 
 
-PER_RUN_KEYS = ("seed", "split_seed", "budget_minutes", "warm_start")
+PER_RUN_KEYS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.metadata.get("per_run"))
 #: Seconds between looks for a baseline that another shard is training (``warm_start=True``), or for a run that
 #: another process has claimed.
 WAIT_POLL_S = 5.0
@@ -380,11 +383,11 @@ def _finished(run_dir: Path) -> bool:
     return (run_dir / "model.pt").is_file() and (run_dir / "evaluation.json").is_file()
 
 
-def _check_finished(
-    run_dir: Path, spec: RunSpec, fingerprint: str, base_config: TrainConfig, warm_start: bool, model: ModelConfig
-) -> str:
-    """The log line of a run finished before (``base_config``, ``warm_start`` and ``model``: what this invocation
-    would train it with); refuses one evaluated on other data."""
+def _check_finished(run_dir: Path, spec: RunSpec, fingerprint: str, resolved: Resolved) -> str:
+    """The log line of a run finished before (``resolved``: what this invocation would train it with); refuses
+    one evaluated on other data."""
+    base_config, model = resolved.run.train, resolved.run.model
+    warm_start = base_config.warm_start is not None
     evaluation = _read_json(run_dir / "evaluation.json")
     if evaluation.get("data", {}).get("events_fingerprint") != fingerprint:
         raise EditFollowerError(
@@ -395,79 +398,56 @@ def _check_finished(
     if spec.conditioned and (saved.get("warm_start") is not None) != warm_start:
         differs.append(f"warm_start={saved.get('warm_start') is not None}")
     try:  # the architecture it was built with, as its checkpoint loads it (older fields filled in)
-        saved_model = ModelConfig.from_dict(evaluation.get("model_config", {})).to_dict()
-    except (TypeError, ValueError):
+        saved_model = load_run_config(evaluation).model.to_dict()
+    except EditFollowerError:
         saved_model = {}
     differs += [f"{k}={saved_model[k]}" for k, v in model.to_dict().items() if saved_model.get(k, v) != v]
     text = ", ".join(filter(None, differs))
     return "done before, skipped" + (f" (trained with {text})" if text else "")
 
 
-def _with_recipe(
-    spec: RunSpec,
-    base_config: TrainConfig,
-    warm_start: bool,
-    recipes: dict[tuple[str, str | None], Recipe],
-    options: dict[str, Any],
-) -> tuple[TrainConfig, bool, dict[str, Any]]:
-    """The shared training config, the warm start and the extra ModelConfig fields of ``spec``: this invocation's
-    (``options``: its ModelConfig fields), with the run's recipe
-    (:func:`~editfollower.experiments.recipes.recipe_for`) on top where it has one. A baseline takes no jerk term
-    from the invocation (the shared comfort terms are the Edit_ runs'), only from its recipe."""
+def resolve_spec(
+    spec: RunSpec, out: Path, settings: Settings, shared: Settings, presets: bool, warm_start: bool
+) -> Resolved:
+    """The resolved configuration of ``spec``'s run (:func:`editfollower.presets.resolve`: defaults <- the job's
+    ``shared`` settings <- the cell's preset <- the invocation's explicit ``settings``), its seeds its split
+    seed's; with ``warm_start`` (or a warm-starting preset) an Edit_ run starts from its same-seed baseline's
+    ``model.pt`` under ``out``. A baseline takes no jerk term from the shared settings."""
     if not spec.conditioned:
-        base_config = dataclasses.replace(base_config, jerk_weight=TrainConfig.jerk_weight)
-    recipe = recipe_for(spec.name, spec.metric, base_config.anchor, recipes, _own_options(spec, options))
-    if recipe is None:
-        return base_config, warm_start, {}
-    return dataclasses.replace(base_config, **recipe.train), warm_start or recipe.warm_start, dict(recipe.model)
+        settings, shared = baseline_settings(settings), baseline_settings(shared)
+    baseline = str(out / "runs" / RunSpec(spec.name, None, spec.seed).run_id / "model.pt")
+    resolved = resolve(spec.name, spec.metric, settings, preset=presets, shared=shared, baseline=baseline)
+    train_config = dataclasses.replace(resolved.run.train, seed=spec.seed, split_seed=spec.seed)
+    if warm_start and spec.conditioned and train_config.warm_start is None:
+        train_config = dataclasses.replace(train_config, warm_start=baseline)
+    return dataclasses.replace(resolved, run=dataclasses.replace(resolved.run, train=train_config))
 
 
-def _own_options(spec: RunSpec, options: dict[str, Any]) -> dict[str, Any]:
-    """The ModelConfig fields of ``options`` that ``spec``'s architecture reads (:data:`ARCHITECTURE_OPTIONS`)."""
-    return {k: v for k, v in options.items() if spec.name in ARCHITECTURE_OPTIONS.get(k, (spec.name,))}
-
-
-def _model_config(spec: RunSpec, options: dict[str, Any]) -> ModelConfig:
-    """The architecture of ``spec``'s run with the ModelConfig fields ``options`` (those it reads)."""
-    return ModelConfig(spec.name, conditioned=spec.conditioned, metric=spec.metric, **_own_options(spec, options))
-
-
-def _recipe_lines(
-    models: Sequence[str],
-    metrics: Sequence[str],
-    anchor: str,
-    recipes: dict[tuple[str, str | None], Recipe],
-    options: dict[str, Any],
+def _config_lines(
+    models: Sequence[str], metrics: Sequence[str], resolve_one: Callable[[RunSpec], Resolved]
 ) -> tuple[str, ...]:
-    """``"Edit_LSTM (headway): warm start, ..."`` for every run of the plan that trains with a recipe."""
-    specs = [RunSpec(name, metric, 0) for name in models for metric in (None, *metrics)]
-    found = [(s, recipe_for(s.name, s.metric, anchor, recipes, _own_options(s, options))) for s in specs]
-    return tuple(f"{s.label}: {recipe.describe()}" for s, recipe in found if recipe is not None)
+    """``"Edit_LSTM (headway): preset ...; model.request=relative, ..."`` for every (architecture, metric) of the
+    plan: its preset and the fields of its resolved configuration that differ from the defaults."""
+    lines = []
+    for spec in [RunSpec(name, metric, 0) for metric in (None, *metrics) for name in models]:
+        resolved = resolve_one(spec)
+        fields = [d for d in differences(resolved.run) if not d.startswith(("train.seed=", "train.split_seed="))]
+        lines.append(f"{spec.label}: {resolved.describe()}; {', '.join(fields) or 'defaults'}")
+    return tuple(lines)
 
 
 def _run_settings(
-    spec: RunSpec,
-    run_dir: Path,
-    base_config: TrainConfig,
-    options: dict[str, Any],
-    share: Callable[[RunSpec], float | None],
-    warm_start: bool = False,
-) -> tuple[ModelConfig, TrainConfig]:
-    """The model and training config of a run: those saved in its ``run.json`` by an earlier invocation (so that
-    it resumes as it started), else new ones with the time budget ``share(spec)`` [min] (and, with
-    ``warm_start``, an Edit_ run's same-seed baseline ``model.pt``), saved there. ``base_config``, ``options``
-    and ``warm_start`` are the run's own (:func:`_with_recipe`)."""
+    spec: RunSpec, run_dir: Path, resolved: Resolved, share: Callable[[RunSpec], float | None]
+) -> RunConfig:
+    """The configuration of a run: the one saved in its ``run.json`` by an earlier invocation (so that it resumes
+    as it started), else ``resolved``'s with the time budget ``share(spec)`` [min], saved there."""
     spec_path = run_dir / "run.json"
     if spec_path.is_file():
-        saved = _read_json(spec_path)
-        return ModelConfig.from_dict(saved["model_config"]), TrainConfig.from_dict(saved["train_config"])
-    model_config = _model_config(spec, options)
-    config = dataclasses.replace(base_config, seed=spec.seed, split_seed=spec.seed, budget_minutes=share(spec))
-    if warm_start and spec.conditioned:
-        baseline = run_dir.parent.parent / RunSpec(spec.name, None, spec.seed).run_id / "model.pt"
-        config = dataclasses.replace(config, warm_start=str(baseline))
-    write_json(spec_path, {"model_config": model_config.to_dict(), "train_config": config.to_dict()})
-    return model_config, config
+        return load_run_config(_read_json(spec_path), spec_path)
+    run = dataclasses.replace(resolved.run, train=dataclasses.replace(resolved.run.train, budget_minutes=share(spec)))
+    preset = resolved.preset.name if resolved.preset is not None else None
+    write_json(spec_path, {"preset": preset, "overridden": list(resolved.overridden), "run_config": run.to_dict()})
+    return run
 
 
 def _budget_share(
@@ -485,12 +465,7 @@ def _budget_share(
 
 
 def _training(
-    run_dir: Path,
-    model_config: ModelConfig,
-    events: Sequence[Event],
-    config: TrainConfig,
-    progress: bool,
-    say: Callable[[str], None],
+    run_dir: Path, run: RunConfig, events: Sequence[Event], progress: bool, say: Callable[[str], None]
 ) -> tuple[dict[str, Any], bool]:
     """The training figures of a run (``train_result.json``), training it first where they are not on disk;
     True when it trained now."""
@@ -500,9 +475,10 @@ def _training(
     # always resume=True: train() starts afresh without last.pt, and a run killed between writing
     # model.pt and last.pt in its first epoch must not stop the benchmark with "already holds a run"
     started = (run_dir / "last.pt").is_file()
+    config = run.train
     budget = "" if config.budget_minutes is None else f", budget {config.budget_minutes:.2f} min"
     say(f"{'resuming' if started else 'training'}{budget}")
-    result = train(model_config, events, run_dir, config, resume=True, progress=progress)
+    result = train(run, events, run_dir, resume=True, progress=progress)
     training = {
         "epochs_run": result.epochs_run,
         "best_epoch": result.best_epoch,
@@ -566,14 +542,14 @@ def run_benchmark(
     models: Sequence[str] = MODEL_NAMES,
     metrics: Sequence[str] = METRICS,
     budget_minutes: float | None = None,
-    train_config: TrainConfig | None = None,
-    model_options: dict[str, Any] | None = None,
+    settings: Settings | None = None,
+    shared: Settings | None = None,
     progress: bool = True,
     log: Callable[[str], None] = print,
     shard: tuple[int, int] | None = None,
     first_seed: int = 0,
     warm_start: bool = False,
-    recipes: dict[tuple[str, str | None], Recipe] | None = None,
+    presets: bool = True,
 ) -> BenchmarkResult:
     """Train and evaluate every run of :func:`plan_runs` into ``out`` and write the tables.
 
@@ -585,9 +561,9 @@ def run_benchmark(
             as an Edit_ model for every metric (``idm`` as Edit_IDM, the reference at equal requests).
         metrics: psi metrics of the Edit_ models.
         budget_minutes: wall time of this invocation [min], shared out over the runs (None: no limit).
-        train_config: settings shared by every run (its seed, split_seed and budget_minutes are set per run).
-        model_options: extra :class:`~editfollower.models.ModelConfig` fields (``hidden``, ``idm_per_step``...;
-            ``idm_per_step`` goes to ``lstm_idm`` only, ``cah`` to ``idm`` and ``lstm_idm``).
+        settings: explicit settings of every run, nested by section (``{"train": {"epochs": 2}, "model":
+            {"hidden": 8}}``; model fields go to the architectures that read them), over the presets.
+        shared: a job's settings (a preset's sections), under the presets.
         progress: training progress bars.
         log: where the per-run progress lines go.
         shard: (I, N): train and evaluate only the I-th of N shares of the plan (:func:`shard_runs`, balanced by
@@ -597,21 +573,19 @@ def run_benchmark(
         first_seed: the first split seed.
         warm_start: each Edit_ run starts from its same-seed baseline (see the module docstring); a run started
             by an earlier invocation keeps the start its ``run.json`` says.
-        recipes: (architecture, metric) -> the recipe its leak-free runs train with on top of ``train_config``
-            (metric None: the baseline; None: :data:`~editfollower.experiments.recipes.RECIPES`; ``{}``: none).
+        presets: the cells' presets (``configs/benchmark``) apply; False: every run trains with the settings.
 
     Returns:
         The records of every run of the plan done so far (by any shard), the files written, and the counts.
     """
     start = time.perf_counter()
     out = Path(out)
-    base_config = train_config or TrainConfig()
-    options = dict(model_options or {})
-    recipes = RECIPES if recipes is None else dict(recipes)
+    settings, shared = dict(settings or {}), dict(shared or {})
     runs = plan_runs(models, metrics, seeds, first_seed)
     mine = runs if shard is None else shard_runs(runs, shard[1])[shard[0]]
     fingerprint = dataset_fingerprint(events)
-    shared = {k: v for k, v in base_config.to_dict().items() if k not in PER_RUN_KEYS}
+    resolve_one = lambda spec: resolve_spec(spec, out, settings, shared, presets, warm_start)  # noqa: E731
+    epochs = resolve_one(RunSpec(runs[0].name, None, 0)).run.train.epochs
     setup = Setup(
         len(runs),
         seeds,
@@ -620,10 +594,10 @@ def run_benchmark(
         tuple(models),
         tuple(metrics),
         budget_minutes,
-        shared,
-        options,
+        merge(shared, settings),
+        {},
         warm_start,
-        _recipe_lines(models, metrics, base_config.anchor, recipes, options),
+        _config_lines([r.name for r in runs if r.seed == first_seed and r.metric is None], metrics, resolve_one),
     )
     trained = skipped = evaluated = 0
     pending = [spec for spec in mine if not _finished(out / "runs" / spec.run_id)]
@@ -632,7 +606,7 @@ def run_benchmark(
         if budget_minutes is None:
             return None
         left = 60 * budget_minutes - (time.perf_counter() - start)  # [s]
-        return _budget_share(out, spec, pending, base_config.epochs, left)
+        return _budget_share(out, spec, pending, epochs, left)
 
     budget_text = "no time budget" if budget_minutes is None else f"budget {budget_minutes:g} min"
     log(
@@ -642,33 +616,11 @@ def run_benchmark(
     for i, spec in enumerate(runs, 1):
         if spec not in mine:
             continue
-        run_dir = out / "runs" / spec.run_id
         prefix = f"[{i:{len(str(len(runs)))}d}/{len(runs)}] seed {spec.seed} {spec.label}"
-        own_config, own_warm_start, own_options = _with_recipe(spec, base_config, warm_start, recipes, options)
-        run_options = {**options, **own_options}
-        say = lambda line, p=prefix: log(f"{p}: {line}")  # noqa: E731
-        token = None if _finished(run_dir) else _wait_for_claim(run_dir, say)
-        try:
-            if _finished(run_dir):  # before, or by the process that held the claim
-                if spec in pending:
-                    pending.remove(spec)
-                model = _model_config(spec, run_options)
-                log(f"{prefix}: {_check_finished(run_dir, spec, fingerprint, own_config, own_warm_start, model)}")
-                skipped += 1
-                continue
-            model_config, config = _run_settings(spec, run_dir, own_config, run_options, share, own_warm_start)
-            if spec in pending:
-                pending.remove(spec)
-            if not (run_dir / "train_result.json").is_file():
-                _wait_for_baseline(config, say)
-            training, fresh = _training(run_dir, model_config, events, config, progress, say)
-            trained += fresh
-            evaluation = _evaluate(run_dir, events, training)
-            evaluated += 1
-        finally:
-            if token is not None:
-                release_run(run_dir, token)
-        log(f"{prefix}: {_summary_line(training, evaluation)} [{(time.perf_counter() - start) / 60:.1f} min]")
+        done = _run_one(spec, out, events, fingerprint, resolve_one(spec), share, pending, progress, prefix, log)
+        trained, evaluated, skipped = trained + done[0], evaluated + done[1], skipped + done[2]
+        if done[3]:
+            log(f"{prefix}: {done[3]} [{(time.perf_counter() - start) / 60:.1f} min]")
 
     seconds = time.perf_counter() - start
     wanted = {spec.run_id for spec in runs}
@@ -685,3 +637,41 @@ def run_benchmark(
     if budget_minutes is not None and seconds > 60 * budget_minutes * 1.05:
         log(f"note: over the {budget_minutes:g} min budget (training checks its budget after each epoch)")
     return result
+
+
+def _run_one(
+    spec: RunSpec,
+    out: Path,
+    events: Sequence[Event],
+    fingerprint: str,
+    resolved: Resolved,
+    share: Callable[[RunSpec], float | None],
+    pending: list[RunSpec],
+    progress: bool,
+    prefix: str,
+    log: Callable[[str], None],
+) -> tuple[int, int, int, str]:
+    """Train (unless done) and evaluate one run of the plan, holding its claim; (trained, evaluated, skipped,
+    its summary line or "")."""
+    run_dir = out / "runs" / spec.run_id
+    say = lambda line: log(f"{prefix}: {line}")  # noqa: E731
+    token = None if _finished(run_dir) else _wait_for_claim(run_dir, say)
+    try:
+        if _finished(run_dir):  # before, or by the process that held the claim
+            if spec in pending:
+                pending.remove(spec)
+            say(_check_finished(run_dir, spec, fingerprint, resolved))
+            return 0, 0, 1, ""
+        if resolved.overridden and not (run_dir / "run.json").is_file():
+            say(f"explicit settings over its preset {resolved.preset.name}: {', '.join(resolved.overridden)}")
+        run = _run_settings(spec, run_dir, resolved, share)
+        if spec in pending:
+            pending.remove(spec)
+        if not (run_dir / "train_result.json").is_file():
+            _wait_for_baseline(run.train, say)
+        training, fresh = _training(run_dir, run, events, progress, say)
+        evaluation = _evaluate(run_dir, events, training)
+    finally:
+        if token is not None:
+            release_run(run_dir, token)
+    return int(fresh), 1, 0, _summary_line(training, evaluation)

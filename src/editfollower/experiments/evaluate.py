@@ -51,7 +51,7 @@ from editfollower.losses import request_anchor
 from editfollower.metrics import FACTORS, accuracy_and_safety, behaved, courtesy_mse, run, sweep
 from editfollower.stats import pearson
 from editfollower.types import Event
-from editfollower.windows import HISTORY_S, HORIZON_S, HZ, WindowBatch, make_windows
+from editfollower.windows import WindowBatch, make_windows
 
 EVAL_SPLITS: tuple[str, ...] = (*SPLITS, "all")
 
@@ -96,29 +96,23 @@ def _courtesy_pair(behaved_psi: torch.Tensor, recorded: torch.Tensor) -> dict[st
     }
 
 
-def training_anchor(train_config: dict) -> str:
-    """The psi anchor a checkpoint was trained with (``history`` or ``recorded``): the base its knob is swept
-    around; a config from before the anchor existed trained on the recording."""
-    return str(train_config.get("anchor", "recorded"))
-
-
 def evaluation_windows(checkpoint: Checkpoint, events: Sequence[Event], split: str) -> tuple[list[Event], WindowBatch]:
     """The events of ``split`` (the checkpoint's split seed) and their evaluation windows: each event's first
     history + horizon, with the checkpoint's window settings (what every evaluation and sweep runs on)."""
-    tc = checkpoint.train_config
-    seed = int(tc.get("split_seed", 0))
+    run = checkpoint.run_config
+    seed = run.train.split_seed
     chosen = select_split(events, split, seed)
     if not chosen:
         raise DataError(f"the {split} split (seed {seed}) of these {len(events)} events is empty")
     try:
         windows = make_windows(
             chosen,
-            hz=tc.get("hz", HZ),
-            history_s=tc.get("history_s", HISTORY_S),
-            horizon_s=tc.get("horizon_s", HORIZON_S),
+            hz=run.windows.hz,
+            history_s=run.windows.history_s,
+            horizon_s=run.windows.horizon_s,
             stride_s=None,
-            mode=tc.get("courtesy_mode", "magnitude"),
-            smooth=int(tc.get("smooth", 1)),
+            mode=run.windows.courtesy_mode,
+            smooth=run.windows.smooth,
         )
     except ValueError as error:
         raise DataError(f"no evaluation window in the {split} split: {error}") from None
@@ -147,9 +141,9 @@ def evaluate_checkpoint(
         A JSON-friendly dict (floats may be NaN; :func:`write_json` turns them into ``null``).
     """
     ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
-    tc = ckpt.train_config
-    split_seed = int(tc.get("split_seed", 0))
-    mode, smooth = tc.get("courtesy_mode", "magnitude"), int(tc.get("smooth", 1))
+    run_config = ckpt.run_config
+    split_seed = run_config.train.split_seed
+    mode, smooth = run_config.windows.courtesy_mode, run_config.windows.smooth
     chosen, windows = evaluation_windows(ckpt, events, split)
     model, config = ckpt.model, ckpt.config
     metric = config.metric if config.conditioned else None
@@ -175,7 +169,7 @@ def evaluate_checkpoint(
             **accuracy_and_safety(rollout_for(psi), windows, recorded_psi, metric, mode, smooth),
         }
 
-    anchor = training_anchor(tc)
+    anchor = run_config.train.anchor
     psi_median = psi_history = psi_anchor = controllability = None
     if metric:
         normalization = ckpt.normalization
@@ -211,7 +205,8 @@ def evaluate_checkpoint(
         "checkpoint": str(ckpt.path),
         "package_version": ckpt.version,
         "best_epoch": ckpt.extra.get("best_epoch"),
-        "train_config": dict(tc),
+        "train_config": run_config.train.to_dict(),
+        "windows": run_config.windows.to_dict(),
         "anchor": anchor if metric else None,
         "split": split,
         "split_seed": split_seed,

@@ -7,153 +7,17 @@ step) plus standardization buffers fitted on the training split. ``forward`` is 
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from editfollower.discourtesy import METRICS
-from editfollower.physics import ACCEL_LIMIT, COOLNESS, Rollout, rollout
+from editfollower.config import ARCHITECTURE_OPTIONS, DEFAULT_REQUEST, REQUESTS, ModelConfig
+
+__all__ = ["ARCHITECTURE_OPTIONS", "DEFAULT_REQUEST", "REQUESTS", "CarFollowingModel", "ModelConfig"]
+from editfollower.physics import ACCEL_LIMIT, Rollout, rollout
 from editfollower.types import N_STATE_FEATURES
 from editfollower.windows import Normalization
-
-#: ModelConfig fields that only some architectures read -> those architectures (elsewhere the field is ignored,
-#: so the CLI refuses it and the benchmark leaves it at its default).
-ARCHITECTURE_OPTIONS: dict[str, tuple[str, ...]] = {
-    "idm_per_step": ("lstm_idm",),
-    "idm_step_correction": ("lstm_idm",),
-    "cah": ("idm", "lstm_idm"),
-    "knob_branch": ("lstm", "lstm_idm", "transformer"),
-}
-#: How an Edit_ model reads a request (:attr:`ModelConfig.request`).
-REQUESTS: tuple[str, ...] = ("relative", "absolute")
-#: The request an architecture's Edit_ model reads unless told otherwise: relative where it was measured to pay
-#: (docs/results.md: Edit_IDM, "Edit_IDM relative to the observed style").
-DEFAULT_REQUEST: dict[str, str] = {
-    "idm": "relative",
-    "lstm": "absolute",
-    "lstm_idm": "absolute",
-    "transformer": "absolute",
-}
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """Architecture of a model; stored in every checkpoint, enough to rebuild it.
-
-    Attributes:
-        name: registry key (``lstm``, ``lstm_idm``, ``transformer``, ``idm``).
-        conditioned: True for the ``Edit_`` variant (psi as input and a courtesy loss; for ``idm``, Edit_IDM:
-            the six parameters affine in the standardized request, see ``request``).
-        metric: the psi metric a conditioned model obeys (``speed``, ``acceleration``, ``jerk``, ``headway``).
-        hidden: LSTM hidden size / Transformer width.
-        layers: encoder layers.
-        decoder_layers: Transformer decoder layers.
-        heads: Transformer attention heads.
-        idm_per_step: ``lstm_idm`` only: an LSTM cell re-estimates the IDM parameters at every horizon step
-            (the default) instead of once per event. Per event, the knob of the paper's speed, acceleration
-            and jerk metrics is weak, because one IDM parameter set cannot change a horizon's speed variation
-            in one consistent direction (figures: docs/results.md).
-        idm_step_correction: per-step ``lstm_idm`` only: the cell adds a correction to the event's parameters
-            (the default) instead of re-estimating them at every step from its own state alone. A stored per-step
-            config without the field (older than it) loads as False, the form it was trained with.
-        dropout: dropout probability inside the networks.
-        psi_scale: how psi is standardized for the input and the courtesy loss: ``log`` (standardized log psi,
-            the default: every metric is positive and right-skewed, and a request of 0.5x should weigh the same
-            for a calm and a lively driver) or ``linear`` (standardized psi, the paper's; needed for
-            ``mode="paper"`` labels, which can be negative).
-        cah: IDM-driven models (``idm``, ``lstm_idm``) only: drive the ACC model, IDM blended with the
-            constant-acceleration heuristic (:data:`~editfollower.physics.COOLNESS`), instead of the paper's
-            plain IDM (the default), so that a gap below the desired one is opened by easing off rather than by
-            braking hard (figures: docs/results.md).
-        request: how an ``Edit_`` model reads its request: ``relative`` to the style its history shows (the
-            network, or Edit_IDM's parameter map, sees ``z(psi) - z(psi_observed)``, see
-            :meth:`CarFollowingModel.request_z`: asked for the driver's own style, it sees 0 whatever that style
-            is) or ``absolute`` (it sees ``z(psi)``). None: the architecture's :data:`DEFAULT_REQUEST`, or
-            ``relative`` with a knob branch. A stored ``Edit_`` config without the field (older than it) loads as
-            ``absolute``.
-        knob_branch: ``Edit_`` ``lstm``, ``transformer`` and per-step (correcting) ``lstm_idm`` only: the width
-            of a knob branch (:mod:`editfollower.models.knob_branch`), a network of its own that moves the baseline
-            network's command (``lstm``, ``transformer``) or IDM parameters (``lstm_idm``) by the relative
-            request, while the baseline network reads no psi; 0 (the default): psi is an input of the network
-            itself. With a branch the request must be relative, and at factor 1 the model is its baseline network.
-    """
-
-    name: str
-    conditioned: bool = False
-    metric: str | None = None
-    hidden: int = 64
-    layers: int = 1
-    decoder_layers: int = 1
-    heads: int = 4
-    idm_per_step: bool = True
-    idm_step_correction: bool = True
-    dropout: float = 0.0
-    psi_scale: str = "log"
-    cah: bool = False
-    request: str | None = None
-    knob_branch: int = 0
-
-    def __post_init__(self) -> None:
-        if self.psi_scale not in ("log", "linear"):
-            raise ValueError(f"psi_scale must be 'log' or 'linear', got {self.psi_scale!r}")
-        if not self.conditioned:  # a baseline has no knob: one canonical value
-            object.__setattr__(self, "knob_branch", 0)
-        if isinstance(self.knob_branch, bool) or not isinstance(self.knob_branch, int) or self.knob_branch < 0:
-            raise ValueError(f"knob_branch must be a width >= 0, got {self.knob_branch!r}")
-        if self.request is None and self.knob_branch:
-            object.__setattr__(self, "request", "relative")
-        if self.request is None or not self.conditioned:  # a baseline reads no request: one canonical value
-            object.__setattr__(self, "request", DEFAULT_REQUEST.get(self.name, "absolute"))
-        if self.request not in REQUESTS:
-            raise ValueError(f"request must be one of {', '.join(REQUESTS)}, got {self.request!r}")
-        if self.conditioned and self.metric not in METRICS:
-            raise ValueError(f"an Edit_ model needs a psi metric, one of {', '.join(METRICS)}; got {self.metric!r}")
-        if not self.conditioned and self.metric is not None:
-            object.__setattr__(self, "metric", None)
-        if not (self.name == "lstm_idm" and self.idm_per_step):  # read by per-step lstm_idm only: one value
-            object.__setattr__(self, "idm_step_correction", True)
-        if self.knob_branch:
-            correcting = self.name == "lstm_idm" and self.idm_per_step and self.idm_step_correction
-            if not (correcting or self.name in ("lstm", "transformer")):
-                raise ValueError(
-                    "a knob branch is built for lstm, transformer and the per-step (correcting) lstm_idm only"
-                )
-            if self.request != "relative":
-                raise ValueError("a knob branch reads the request relative to the observed style: request='relative'")
-
-    @property
-    def display_name(self) -> str:
-        """The table name: ``IDM``, ``LSTM``, ``LSTM_IDM``, ``Transformer`` (the paper's), ``Edit_`` before it for
-        the conditioned variant (``Edit_IDM``, ``Edit_LSTM_IDM``...)."""
-        base = {"lstm": "LSTM", "lstm_idm": "LSTM_IDM", "transformer": "Transformer", "idm": "IDM"}[self.name]
-        return f"Edit_{base}" if self.conditioned else base
-
-    @property
-    def coolness(self) -> float:
-        """The ``coolness`` an IDM-driven model passes to :func:`~editfollower.physics.idm_acceleration`."""
-        return COOLNESS if self.cah else 0.0
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly form."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Inverse of :meth:`to_dict`. A stored ``Edit_`` config without ``request`` (older than it) loads as
-        ``absolute``, what it was trained with; Edit_IDM's earlier name of the field, ``idm_request``, is read as
-        ``request``; a stored per-step ``lstm_idm`` config without ``idm_step_correction`` as False. TypeError or
-        ValueError if malformed."""
-        data = dict(data)
-        if "idm_request" in data:
-            data.setdefault("request", data.pop("idm_request"))
-        elif data.get("conditioned") and "request" not in data:
-            data["request"] = "absolute"
-        if data.get("name") == "lstm_idm" and data.get("idm_per_step", True):
-            data.setdefault("idm_step_correction", False)
-        return cls(**data)
 
 
 def bounded_acceleration(raw: Tensor) -> Tensor:
