@@ -18,6 +18,7 @@ def knob_run(tmp_path_factory):
     """A headway Edit_LSTM_IDM trained for a few seconds on 64 synthetic IDM drivers whose parameters follow an
     aggressiveness level k (tests/test_knob_synthetic.py checks that its knob orders them), trained once per
     session: (its run directory, read-only, the events, their (64,) k)."""
+    from editfollower.config import RunConfig
     from editfollower.models import ModelConfig
     from editfollower.synthetic import idm_population
     from editfollower.train import TrainConfig, train
@@ -25,7 +26,12 @@ def knob_run(tmp_path_factory):
     events, k = idm_population(64, seed=0)
     out = tmp_path_factory.mktemp("knob") / "edit_lstm_idm_headway"
     config = TrainConfig(epochs=10, batch_size=64, alpha=1.0, patience=100, seed=0)
-    train(ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=16), events, out, config, progress=False)
+    train(
+        RunConfig(ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=16), config),
+        events,
+        out,
+        progress=False,
+    )
     return out, events, k
 
 

@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `tests.helpers` 
 
 import torch
 
+from editfollower.config import RunConfig, WindowConfig
 from editfollower.models import ModelConfig
 from editfollower.train import TrainConfig, train
 from tests.helpers import make_event
@@ -40,21 +41,20 @@ def tiny_model(name: str = "lstm", edit: bool = True, dropout: float = 0.0) -> M
     return ModelConfig(name, conditioned=edit, metric=metric, hidden=8, layers=2, heads=2, dropout=dropout)
 
 
+#: 1 s history, 2 s horizon, a window every second.
+TINY_WINDOWS = WindowConfig(history_s=1.0, horizon_s=2.0, stride_s=1.0)
+
+
 def tiny_config(**changes: object) -> TrainConfig:
-    """1 s history, 2 s horizon, 32 training windows in 4 batches of 8 per epoch, 4 epochs."""
-    options: dict = dict(
-        epochs=4,
-        batch_size=8,
-        lr=1e-2,
-        patience=10,
-        seed=3,
-        history_s=1.0,
-        horizon_s=2.0,
-        stride_s=1.0,
-        max_windows=32,
-    )
+    """32 training windows (of :data:`TINY_WINDOWS`) in 4 batches of 8 per epoch, 4 epochs."""
+    options: dict = dict(epochs=4, batch_size=8, lr=1e-2, patience=10, seed=3, max_windows=32)
     options.update(changes)
     return TrainConfig(**options)
+
+
+def tiny_run(model: ModelConfig, config: TrainConfig | None = None) -> RunConfig:
+    """``model`` trained with ``config`` (default :func:`tiny_config`) on :data:`TINY_WINDOWS`."""
+    return RunConfig(model, config or tiny_config(), TINY_WINDOWS)
 
 
 def main() -> None:
@@ -74,10 +74,9 @@ def main() -> None:
             time.sleep(600)  # the test kills us here, mid-epoch
 
     result = train(
-        tiny_model(args.model, args.edit, args.dropout),
+        tiny_run(tiny_model(args.model, args.edit, args.dropout)),
         tiny_events(),
         args.out,
-        tiny_config(),
         progress=False,
         on_step=on_step,
     )

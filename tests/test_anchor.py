@@ -22,7 +22,7 @@ from editfollower.models import ModelConfig, build_model
 from editfollower.train import TrainConfig, train, training_loss, validation_knob
 from editfollower.types import Event
 from editfollower.windows import MIN_CALIBRATION_PAIRS, Normalization, PsiCalibration, make_windows
-from tests.ddp_worker import tiny_config, tiny_events
+from tests.ddp_worker import tiny_config, tiny_events, tiny_run
 
 HISTORY_S, HORIZON_S = 1.0, 2.0  # [s]
 H = round(HISTORY_S * 10)  # history samples at 10 Hz
@@ -231,7 +231,7 @@ def tiny_runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("anchors")
     model = ModelConfig("lstm", conditioned=True, metric="speed", hidden=8)
     results = {
-        anchor: train(model, events, root / anchor, tiny_config(epochs=2, anchor=anchor), progress=False)
+        anchor: train(tiny_run(model, tiny_config(epochs=2, anchor=anchor)), events, root / anchor, progress=False)
         for anchor in ("history", "recorded")
     }
     return events, results
@@ -243,19 +243,24 @@ def test_a_tiny_model_trains_with_both_anchors(tiny_runs, tmp_path):
     for anchor, result in results.items():
         assert result.epochs_run == 2 and math.isfinite(result.best_val)
         checkpoint = load_checkpoint(result.checkpoint)
-        assert checkpoint.train_config["anchor"] == anchor
+        assert checkpoint.run_config.train.anchor == anchor
         assert checkpoint.normalization.calibration("speed").pairs == 32  # fitted on the 32 training windows
         logs[anchor] = result.best_val
     assert logs["history"] != logs["recorded"]
     with pytest.raises(EditFollowerError, match="unknown psi anchor 'future'"):
-        train(ModelConfig("lstm", hidden=8), events, tmp_path / "run", tiny_config(anchor="future"), progress=False)
+        train(
+            tiny_run(ModelConfig("lstm", hidden=8), tiny_config(anchor="future")),
+            events,
+            tmp_path / "run",
+            progress=False,
+        )
     assert not (tmp_path / "run").exists()
 
 
 def test_validation_sweeps_and_evaluation_use_the_anchor_of_the_training(tiny_runs):
     events, results = tiny_runs
     history = load_checkpoint(results["history"].checkpoint)
-    config = TrainConfig.from_dict(history.train_config)
+    config = history.run_config.train
     windows = make_windows(events[:6], history_s=HISTORY_S, horizon_s=HORIZON_S, stride_s=1.0)
     anchor = history.normalization.anchor_psi(windows.history, windows.dt, "speed")
     for base, choice in ((anchor, "history"), (windows.psi["speed"], "recorded")):

@@ -22,6 +22,7 @@ from editfollower.checkpoint import (
     read_payload,
     save_checkpoint,
 )
+from editfollower.config import TrainConfig
 from editfollower.errors import DataError, EditFollowerError, SchemaError
 from editfollower.follower import Follower
 from editfollower.models import ModelConfig, build_model
@@ -68,8 +69,8 @@ def test_round_trip_rebuilds_the_same_model(config, windows, events, tmp_path):
     loaded = load_checkpoint(path)
     assert loaded.config == config
     assert loaded.normalization == model.normalization
-    assert (loaded.train_config, loaded.fingerprint, loaded.version, loaded.extra) == (
-        TRAIN_CONFIG,
+    assert (loaded.run_config.train, loaded.fingerprint, loaded.version, loaded.extra) == (
+        TrainConfig.from_dict(TRAIN_CONFIG),
         fingerprint,
         __version__,
         {"note": 1},
@@ -89,8 +90,8 @@ def test_a_checkpoint_holds_weights_config_statistics_fingerprint_and_version(wi
     path = save_checkpoint(tmp_path / "model.pt", checkpoint_payload(model, TRAIN_CONFIG, dataset_fingerprint(events)))
     payload = read_payload(path)
     assert payload["package_version"] == __version__
-    assert payload["model_config"] == dataclasses.asdict(config)  # every field, not only the non-defaults
-    assert payload["train_config"] == TRAIN_CONFIG
+    assert payload["run_config"]["model"] == dataclasses.asdict(config)  # every field, not only the non-defaults
+    assert payload["run_config"]["train"] == TrainConfig.from_dict(TRAIN_CONFIG).to_dict()
     assert payload["dataset_fingerprint"] == dataset_fingerprint(events)
     assert payload["state_dict"].keys() == model.state_dict().keys()
     normalization = payload["normalization"]
@@ -146,7 +147,8 @@ def test_foreign_torch_files_are_refused(good_file, tmp_path):
     _refused(tmp_path / "future.pt", SchemaError, "format version 99")
     torch.save({k: v for k, v in payload.items() if k != "normalization"}, tmp_path / "partial.pt")
     _refused(tmp_path / "partial.pt", SchemaError, "lacks normalization")
-    torch.save({**payload, "model_config": {**payload["model_config"], "hidden": 16}}, tmp_path / "misfit.pt")
+    run = payload["run_config"]
+    torch.save({**payload, "run_config": {**run, "model": {**run["model"], "hidden": 16}}}, tmp_path / "misfit.pt")
     _refused(tmp_path / "misfit.pt", SchemaError, "does not rebuild a model")
 
 

@@ -19,6 +19,7 @@ import torch
 
 from editfollower.checkpoint import load_checkpoint
 from editfollower.cli import main
+from editfollower.config import RunConfig
 from editfollower.data.split import split_events
 from editfollower.data.store import write_events
 from editfollower.discourtesy import METRICS
@@ -86,7 +87,7 @@ def checkpoints(events, tmp_path_factory):
         "idm": ModelConfig("idm"),
         "edit": ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8),
     }.items():
-        out[key] = train(config, events, root / key, TINY, progress=False).checkpoint
+        out[key] = train(RunConfig(config, TINY), events, root / key, progress=False).checkpoint
     return out
 
 
@@ -522,8 +523,8 @@ def test_cli_train_and_evaluate(events, tmp_path, capsys):
     assert re.search(kept, capsys.readouterr().out)
     ckpt = load_checkpoint(run_dir / "model.pt")
     assert ckpt.config.metric == "speed" and ckpt.config.hidden == 8
-    assert ckpt.train_config["selection"] == "knob" and ckpt.train_config["extra_requests"] == 5
-    assert ckpt.train_config["request_range"] == [0.6, 1.4] and ckpt.train_config["epochs"] == 1
+    assert ckpt.run_config.train.selection == "knob" and ckpt.run_config.train.extra_requests == 5
+    assert ckpt.run_config.train.request_range == (0.6, 1.4) and ckpt.run_config.train.epochs == 1
     capsys.readouterr()
     assert main(["evaluate", str(run_dir / "model.pt"), str(store), "--json", str(tmp_path / "e.json")]) == 0
     assert "Edit_LSTM (speed psi)" in capsys.readouterr().out

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from editfollower.checkpoint import checkpoint_payload, dataset_fingerprint, load_checkpoint, save_checkpoint
+from editfollower.config import RunConfig
 from editfollower.discourtesy import METRICS
 from editfollower.models import ModelConfig, build_model
 from editfollower.models.idm import DESCRIBE_FACTORS, IDM_LR_MULTIPLIER, IDMFollower
@@ -105,7 +106,7 @@ def test_absolute_edit_idm_and_older_configs(population, normalization, tmp_path
     assert ModelConfig.from_dict({**stored, "idm_request": "relative"}).request == "relative"  # its earlier name
     assert ModelConfig.from_dict({"name": "idm"}).request == "relative"  # plain IDM never reads it
     payload = checkpoint_payload(absolute, {}, dataset_fingerprint(events))
-    del payload["model_config"]["request"]
+    del payload["run_config"]["model"]["request"]
     loaded = load_checkpoint(save_checkpoint(tmp_path / "old.pt", payload)).model
     with torch.no_grad():
         b = loaded.begin(windows.history, torch.full((len(windows),), median))
@@ -168,7 +169,7 @@ def test_describe_reports_the_fitted_function(normalization):
 def test_a_short_fit_shortens_the_time_gap_as_the_headway_request_rises(population, tmp_path):
     events, _ = population
     config = TrainConfig(epochs=4, batch_size=32, patience=100, seed=0, extra_requests=2, selection="loss")
-    train(ModelConfig("idm", conditioned=True, metric="headway"), events, tmp_path, config, progress=False)
+    train(RunConfig(ModelConfig("idm", conditioned=True, metric="headway"), config), events, tmp_path, progress=False)
     described = load_checkpoint(tmp_path / "last.pt").model.describe()
     assert described["T_w"] < 0  # more headway discourtesy (v / gap) asks for a shorter desired time gap
     assert described["T_at_1.5x"] < described["T"] < described["T_at_0.5x"]

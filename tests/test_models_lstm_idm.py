@@ -68,7 +68,7 @@ def test_a_checkpoint_of_the_re_estimating_form_loads_as_trained_and_runs_the_pl
     )
     assert old.step_head is None and old.step_slope_head is None
     payload = checkpoint_payload(old, {}, "fp")
-    del payload["model_config"]["idm_step_correction"]  # as written before the field existed
+    del payload["run_config"]["model"]["idm_step_correction"]  # as written before the field existed
     loaded = load_checkpoint(save_checkpoint(tmp_path / "old.pt", payload)).model
     assert loaded.config.idm_step_correction is False and loaded.step_head is None
     psi = windows.psi["speed"] if conditioned else None

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from editfollower.cli import build_parser
+from editfollower.cli_config import settings_from_args
 from editfollower.models import ModelConfig, build_model
 from editfollower.models.base import DEFAULT_REQUEST
 from editfollower.windows import Normalization, make_windows
@@ -82,8 +83,8 @@ def test_defaults_per_architecture_legacy_configs_and_baselines():
 def test_the_cli_passes_the_request(tmp_path):
     parser = build_parser()
     args = parser.parse_args(["train", "bundled", "--model", "transformer", "--courtesy", "headway", "--out", "x"])
-    assert args.request is None
+    assert settings_from_args(args) == {}
     args = parser.parse_args(["benchmark", "bundled", "--out", "x", "--request", "relative"])
-    assert args.request == "relative"
+    assert settings_from_args(args) == {"model": {"request": "relative"}}
     with pytest.raises(SystemExit):
         parser.parse_args(["benchmark", "bundled", "--out", "x", "--request", "sideways"])

@@ -12,6 +12,7 @@ import torch
 
 import editfollower.sim.simulate as simulate_module
 from editfollower.checkpoint import checkpoint_payload, load_checkpoint, save_checkpoint
+from editfollower.config import RunConfig
 from editfollower.data.store import write_events
 from editfollower.definitions import MIN_SPEED_FOR_TIME_GAP
 from editfollower.discourtesy import discourtesy
@@ -58,7 +59,12 @@ def trained(tmp_path_factory):
     # the paper's recipe: its 3-epoch model settles well within the warm-up at every factor; these tests are about
     # the simulator (settling, a gap per psi), not about the training recipe
     config = TrainConfig(epochs=3, batch_size=64, alpha=1.0, patience=100, seed=0, anchor="recorded")
-    train(ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8), events, out, config, progress=False)
+    train(
+        RunConfig(ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8), config),
+        events,
+        out,
+        progress=False,
+    )
     return out / "model.pt"
 
 

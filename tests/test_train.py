@@ -19,6 +19,7 @@ import torch
 import torch.distributed as dist
 
 from editfollower.checkpoint import dataset_fingerprint, load_checkpoint, read_payload
+from editfollower.config import load_run_config
 from editfollower.distributed import shard
 from editfollower.errors import EditFollowerError
 from editfollower.knob import comfort_gap, knob_shortfall
@@ -35,10 +36,11 @@ from editfollower.losses import (
 )
 from editfollower.models import MODELS, ModelConfig, build_model
 from editfollower.physics import IDMParams, Rollout, idm_acceleration, mean_square_jerk, rollout
-from editfollower.run_dir import RUN_FILES
+from editfollower.presets import read_toml
+from editfollower.run_dir import CONFIG_FILE, RUN_FILES
 from editfollower.train import SHORTFALL_WEIGHT, TrainConfig, resolve_device, train
 from editfollower.windows import Normalization, WindowBatch, make_windows
-from tests.ddp_worker import tiny_config, tiny_events, tiny_model
+from tests.ddp_worker import tiny_config, tiny_events, tiny_model, tiny_run
 from tests.helpers import make_event
 
 REPO = Path(__file__).resolve().parents[1]
@@ -79,7 +81,7 @@ def events():
 def reference(tmp_path_factory, events):
     """An uninterrupted tiny Edit_LSTM run (the one the worker script trains)."""
     out = tmp_path_factory.mktemp("reference") / "run"
-    result = train(tiny_model(edit=True, dropout=DROPOUT), events, out, tiny_config(), progress=False)
+    result = train(tiny_run(tiny_model(edit=True, dropout=DROPOUT), tiny_config()), events, out, progress=False)
     return out, result
 
 
@@ -112,20 +114,22 @@ def test_knob_shortfall_known_numbers():
 
 def test_loss_selection_keeps_the_lowest_validation_loss_and_baselines_never_sweep(events, tmp_path):
     config = dataclasses.replace(tiny_config(), selection="loss")
-    result = train(tiny_model(edit=True, dropout=DROPOUT), events, tmp_path / "edit", config, progress=False)
+    result = train(tiny_run(tiny_model(edit=True, dropout=DROPOUT), config), events, tmp_path / "edit", progress=False)
     rows = read_log(tmp_path / "edit" / "log.csv")
     assert int(min(rows, key=lambda r: float(r["val_total"]))["epoch"]) == result.best_epoch
     assert all(math.isnan(float(r["val_knob_shortfall"])) for r in rows)
-    baseline = train(tiny_model(edit=False, dropout=DROPOUT), events, tmp_path / "base", tiny_config(), progress=False)
+    baseline = train(
+        tiny_run(tiny_model(edit=False, dropout=DROPOUT), tiny_config()), events, tmp_path / "base", progress=False
+    )
     rows = read_log(tmp_path / "base" / "log.csv")
     assert int(min(rows, key=lambda r: float(r["val_total"]))["epoch"]) == baseline.best_epoch
     assert all(math.isnan(float(r["val_sweep_spearman"])) for r in rows)
 
 
 def test_unknown_selection_is_refused(events, tmp_path):
-    config = dataclasses.replace(tiny_config(), selection="newest")
-    with pytest.raises(EditFollowerError, match="unknown selection 'newest'"):
-        train(tiny_model(edit=True), events, tmp_path / "run", config, progress=False)
+    with pytest.raises(EditFollowerError, match=r"selection \(--selection\): unknown selection 'newest'"):
+        config = dataclasses.replace(tiny_config(), selection="newest")  # refused as the config is built
+        train(tiny_run(tiny_model(edit=True), config), events, tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
 
 
@@ -145,18 +149,27 @@ def test_reference_run_writes_its_files(reference, events):
     assert sum(int(r["best"]) for r in rows) >= 1
     checkpoint = load_checkpoint(result.checkpoint)
     assert checkpoint.config == tiny_model(edit=True, dropout=DROPOUT)
-    assert checkpoint.train_config == tiny_config().to_dict()
+    assert checkpoint.run_config.train == tiny_config()
     assert checkpoint.fingerprint == dataset_fingerprint(events)
     assert checkpoint.extra["best_epoch"] == result.best_epoch
-    assert sorted(p.name for p in out.iterdir()) == sorted(RUN_FILES)  # no temporary file left behind
+    assert sorted(p.name for p in out.iterdir()) == sorted((*RUN_FILES, CONFIG_FILE))  # no temporary file left
+    # config.toml is the resolved configuration, and reads back to it exactly
+    assert load_run_config({"run_config": read_toml(out / CONFIG_FILE)}) == checkpoint.run_config
 
 
 def test_same_seed_same_numbers(reference, events, tmp_path):
     out, _ = reference
-    again = train(tiny_model(edit=True, dropout=DROPOUT), events, tmp_path / "again", tiny_config(), progress=False)
+    again = train(
+        tiny_run(tiny_model(edit=True, dropout=DROPOUT), tiny_config()), events, tmp_path / "again", progress=False
+    )
     assert again.best_val == reference[1].best_val
     assert_same_run(out, tmp_path / "again")
-    train(tiny_model(edit=True, dropout=DROPOUT), events, tmp_path / "other", tiny_config(seed=4), progress=False)
+    train(
+        tiny_run(tiny_model(edit=True, dropout=DROPOUT), tiny_config(seed=4)),
+        events,
+        tmp_path / "other",
+        progress=False,
+    )
     assert read_log(tmp_path / "other" / "log.csv") != read_log(out / "log.csv")
 
 
@@ -186,7 +199,9 @@ def test_resume_after_sigkill_mid_epoch_matches_uninterrupted_run(reference, eve
     # killed mid-epoch 3: last.pt and the log hold two finished epochs
     assert read_payload(out / "last.pt")["extra"]["resume"]["state"]["epoch"] == 2
     assert len(read_log(out / "log.csv")) == 2
-    result = train(tiny_model(edit=True, dropout=DROPOUT), events, out, tiny_config(), resume=True, progress=False)
+    result = train(
+        tiny_run(tiny_model(edit=True, dropout=DROPOUT), tiny_config()), events, out, resume=True, progress=False
+    )
     expected = reference[1]
     assert (result.best_epoch, result.best_val, result.epochs_run) == (
         expected.best_epoch,
@@ -206,18 +221,18 @@ def test_resume_refuses_another_config_or_other_data(reference, events, tmp_path
     before = _snapshot(out)
     model, config = tiny_model(edit=True, dropout=DROPOUT), tiny_config()
     with pytest.raises(EditFollowerError, match="already holds a training run"):
-        train(model, events, out, config, progress=False)
+        train(tiny_run(model, config), events, out, progress=False)
     with pytest.raises(EditFollowerError, match=r"last\.pt: cannot resume.*lr: 0\.01 there, 0\.005 here"):
-        train(model, events, out, tiny_config(lr=5e-3), resume=True, progress=False)
+        train(tiny_run(model, tiny_config(lr=5e-3)), events, out, resume=True, progress=False)
     with pytest.raises(EditFollowerError, match=r"another model config \(hidden: 8 there, 16 here\)"):
-        train(dataclasses.replace(model, hidden=16), events, out, config, resume=True, progress=False)
+        train(tiny_run(dataclasses.replace(model, hidden=16), config), events, out, resume=True, progress=False)
     changed = [*events[:-1], make_event(events[-1].event_id, n=80, recording="rec23", follower="23", seed=99)]
     with pytest.raises(EditFollowerError, match="other events"):
-        train(model, changed, out, config, resume=True, progress=False)
+        train(tiny_run(model, config), changed, out, resume=True, progress=False)
     assert _snapshot(out) == before  # a refusal touches nothing
     (out / "last.pt").write_bytes(b"\0" * 100)
     with pytest.raises(EditFollowerError, match=r"last\.pt.*not a torch zip archive"):
-        train(model, events, out, config, resume=True, progress=False)
+        train(tiny_run(model, config), events, out, resume=True, progress=False)
 
 
 def test_resume_of_a_finished_run_changes_nothing_and_can_extend_it(reference, events, tmp_path):
@@ -226,12 +241,12 @@ def test_resume_of_a_finished_run_changes_nothing_and_can_extend_it(reference, e
     (out / ".last.pt.abc123.tmp.pt").write_bytes(b"half a checkpoint from a killed write")
     before = _snapshot(out)
     model = tiny_model(edit=True, dropout=DROPOUT)
-    result = train(model, events, out, tiny_config(), resume=True, progress=False)
+    result = train(tiny_run(model, tiny_config()), events, out, resume=True, progress=False)
     assert (result.epochs_run, result.best_val, result.stop_reason) == (4, reference[1].best_val, "epochs")
     assert _snapshot(out) == before
     assert not (out / ".last.pt.abc123.tmp.pt").exists()
     # the stopping rules may change on resume: two more epochs continue the same run
-    longer = train(model, events, out, tiny_config(epochs=6), resume=True, progress=False)
+    longer = train(tiny_run(model, tiny_config(epochs=6)), events, out, resume=True, progress=False)
     rows = read_log(out / "log.csv")
     assert longer.epochs_run == 6 and len(rows) == 6
     assert rows[:4] == read_log(reference[0] / "log.csv")
@@ -239,13 +254,13 @@ def test_resume_of_a_finished_run_changes_nothing_and_can_extend_it(reference, e
 
 def test_budget_is_kept_across_resumes(events, tmp_path):
     model, out = tiny_model(edit=False), tmp_path / "run"
-    first = train(model, events, out, tiny_config(budget_minutes=1e-9), progress=False)
+    first = train(tiny_run(model, tiny_config(budget_minutes=1e-9)), events, out, progress=False)
     assert (first.epochs_run, first.stop_reason) == (1, "budget")
     # the time already spent is in last.pt: a resume under the same budget starts no epoch
-    again = train(model, events, out, tiny_config(budget_minutes=1e-9), resume=True, progress=False)
+    again = train(tiny_run(model, tiny_config(budget_minutes=1e-9)), events, out, resume=True, progress=False)
     assert (again.epochs_run, again.stop_reason) == (1, "budget")
     assert again.seconds == first.seconds > 0
-    rest = train(model, events, out, tiny_config(), resume=True, progress=False)
+    rest = train(tiny_run(model, tiny_config()), events, out, resume=True, progress=False)
     assert (rest.epochs_run, rest.stop_reason) == (4, "epochs")
     assert len(read_log(out / "log.csv")) == 4
 
@@ -263,7 +278,9 @@ def test_early_stopping_after_patience(events, tmp_path, monkeypatch):
         return {k: v + len(calls) * n for k, v in sums.items()}, n
 
     monkeypatch.setattr(train_module, "_loss_sums", worse_each_epoch)
-    result = train(tiny_model(edit=False), events, tmp_path / "run", tiny_config(epochs=10, patience=2), progress=False)
+    result = train(
+        tiny_run(tiny_model(edit=False), tiny_config(epochs=10, patience=2)), events, tmp_path / "run", progress=False
+    )
     assert (result.epochs_run, result.best_epoch, result.stop_reason) == (3, 1, "patience")
     assert [r["best"] for r in read_log(tmp_path / "run" / "log.csv")] == ["1", "0", "0"]
 
@@ -277,14 +294,14 @@ def test_a_nan_loss_stops_with_a_clear_error_and_writes_nothing(events, tmp_path
 
     monkeypatch.setattr(train_module, "batch_loss", nan_loss)
     with pytest.raises(EditFollowerError, match="diverged in epoch 1"):
-        train(tiny_model(edit=False), events, tmp_path / "run", tiny_config(), progress=False)
+        train(tiny_run(tiny_model(edit=False), tiny_config()), events, tmp_path / "run", progress=False)
     assert not any((tmp_path / "run" / name).exists() for name in RUN_FILES)
 
 
 def test_cuda_is_refused_clearly_without_a_gpu(events, tmp_path, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(EditFollowerError, match="--device cuda asked for, but torch .* sees no CUDA device"):
-        train(tiny_model(edit=False), events, tmp_path / "run", tiny_config(device="cuda"), progress=False)
+        train(tiny_run(tiny_model(edit=False), tiny_config(device="cuda")), events, tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
     with pytest.raises(EditFollowerError, match="not supported"):
         resolve_device("meta")
@@ -325,7 +342,7 @@ def test_torchrun_two_cpu_ranks_end_with_identical_weights(events, tmp_path):
     assert load_checkpoint(out / "model.pt").extra["best_epoch"] == rank0["best_epoch"]
     assert len(read_log(out / "log.csv")) == 4
     # equal shares and averaged gradients: the same training as one process on the whole batch, up to rounding
-    single = train(tiny_model("lstm", edit=False), events, tmp_path / "single", tiny_config(), progress=False)
+    single = train(tiny_run(tiny_model("lstm", edit=False), tiny_config()), events, tmp_path / "single", progress=False)
     for key, value in single.model.state_dict().items():
         torch.testing.assert_close(rank0["state_dict"][key], value, atol=1e-5, rtol=1e-4)
     assert single.best_epoch == rank0["best_epoch"]

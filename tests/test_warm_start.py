@@ -15,7 +15,7 @@ from editfollower.models import CarFollowingModel, ModelConfig, build_model
 from editfollower.train import TrainConfig, prepare_windows, train
 from editfollower.warm_start import psi_weight_masks, warm_start
 from editfollower.windows import Normalization, make_windows
-from tests.ddp_worker import tiny_config, tiny_events, tiny_model
+from tests.ddp_worker import TINY_WINDOWS, tiny_config, tiny_events, tiny_model, tiny_run
 
 ARCHITECTURES = [
     ModelConfig("idm"),
@@ -88,38 +88,42 @@ def test_refuses_another_architecture_size_kind_or_training_windows(windows):
 
 def test_training_warm_starts_from_the_baseline_file(tmp_path):
     events = tiny_events(n_events=12, n_samples=40)
-    base = train(tiny_model("lstm", edit=False), events, tmp_path / "base", tiny_config(epochs=1), progress=False)
+    base = train(
+        tiny_run(tiny_model("lstm", edit=False), tiny_config(epochs=1)), events, tmp_path / "base", progress=False
+    )
     config = tiny_config(epochs=1, warm_start=str(base.checkpoint))
-    edit = train(tiny_model("lstm"), events, tmp_path / "warm", config, progress=False)
+    edit = train(tiny_run(tiny_model("lstm"), config), events, tmp_path / "warm", progress=False)
     stored = load_checkpoint(edit.checkpoint)
-    assert stored.train_config["warm_start"] == str(base.checkpoint)
-    assert TrainConfig.from_dict(stored.train_config) == config
-    cold = train(tiny_model("lstm"), events, tmp_path / "cold", tiny_config(epochs=1), progress=False)
+    assert stored.run_config.train.warm_start == str(base.checkpoint)
+    assert stored.run_config.train == config
+    cold = train(tiny_run(tiny_model("lstm"), tiny_config(epochs=1)), events, tmp_path / "cold", progress=False)
     assert edit.best_val != cold.best_val  # the start decides the numbers
     # the comfort part of the selection judges a warm run against its baseline's jerk on the sweep windows
     state = lambda run: read_payload(run / "last.pt")["extra"]["resume"]["state"]  # noqa: E731
-    sweep_windows = prepare_windows(events, config)[2]
+    sweep_windows = prepare_windows(events, config, TINY_WINDOWS)[2]
     expected = baseline_rms_jerk(load_checkpoint(base.checkpoint).model, sweep_windows)
     assert state(tmp_path / "warm")["comfort_reference"] == pytest.approx(expected) and expected > 0
     assert state(tmp_path / "cold")["comfort_reference"] is None
     with pytest.raises(EditFollowerError, match="a warm start is for Edit_ models"):
-        train(tiny_model("lstm", edit=False), events, tmp_path / "b2", config, progress=False)
+        train(tiny_run(tiny_model("lstm", edit=False), config), events, tmp_path / "b2", progress=False)
     with pytest.raises(EditFollowerError, match="trained on other events"):
         other = [*events[:-1], dataclasses.replace(events[-1], gap=events[-1].gap + 0.01)]
-        train(tiny_model("lstm"), other, tmp_path / "other", config, progress=False)
+        train(tiny_run(tiny_model("lstm"), config), other, tmp_path / "other", progress=False)
     with pytest.raises(EditFollowerError, match="cannot warm-start"):
         missing = dataclasses.replace(config, warm_start=str(tmp_path / "none.pt"))
-        train(tiny_model("lstm"), events, tmp_path / "missing", missing, progress=False)
+        train(tiny_run(tiny_model("lstm"), missing), events, tmp_path / "missing", progress=False)
 
 
 def test_knob_only_training_moves_the_psi_weights_alone_and_a_relative_model_drives_as_its_baseline_at_factor_1(
     tmp_path,
 ):
     events = tiny_events(n_events=12, n_samples=40)
-    base = train(tiny_model("lstm", edit=False), events, tmp_path / "base", tiny_config(epochs=1), progress=False)
+    base = train(
+        tiny_run(tiny_model("lstm", edit=False), tiny_config(epochs=1)), events, tmp_path / "base", progress=False
+    )
     config = tiny_config(epochs=2, warm_start=str(base.checkpoint), knob_only=True)
     relative = dataclasses.replace(tiny_model("lstm"), request="relative")
-    edit = train(relative, events, tmp_path / "knob", config, progress=False)
+    edit = train(tiny_run(relative, config), events, tmp_path / "knob", progress=False)
     baseline, model = load_checkpoint(base.checkpoint).model, load_checkpoint(edit.checkpoint).model
     masks = psi_weight_masks(model)
     assert {name for name, mask in masks.items() if mask.any()} == {
@@ -133,7 +137,7 @@ def test_knob_only_training_moves_the_psi_weights_alone_and_a_relative_model_dri
             assert torch.equal(tensor[:, :-1], source[name]) and tensor[:, -1].abs().max() > 0, name
         else:
             assert torch.equal(tensor, source[name]), name
-    windows = prepare_windows(events, config)[1]
+    windows = prepare_windows(events, config, TINY_WINDOWS)[1]
     observed = model.observed_psi(windows.history)
     with torch.no_grad():
         own = model(windows.history, windows.leader_speed, windows.dt, observed)
@@ -143,4 +147,4 @@ def test_knob_only_training_moves_the_psi_weights_alone_and_a_relative_model_dri
     assert not torch.allclose(other.acceleration, want.acceleration)  # the knob is what training added
     assert TrainConfig.from_dict({k: v for k, v in config.to_dict().items() if k != "knob_only"}).knob_only is False
     with pytest.raises(EditFollowerError, match="knob_only trains the psi weights of a warm start"):
-        train(relative, events, tmp_path / "cold", tiny_config(epochs=1, knob_only=True), progress=False)
+        train(tiny_run(relative, tiny_config(epochs=1, knob_only=True)), events, tmp_path / "cold", progress=False)

@@ -78,9 +78,16 @@ class Checkpoint:
 
 
 def checkpoint_payload(
-    model: CarFollowingModel, run: RunConfig, fingerprint: str, extra: dict[str, Any] | None = None
+    model: CarFollowingModel,
+    run: RunConfig | Mapping[str, Any],
+    fingerprint: str,
+    extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The dict a checkpoint file holds (plain types and tensors only); ``run``'s model is ``model.config``."""
+    """The dict a checkpoint file holds (plain types and tensors only). ``run``: the run configuration, whose model
+    is ``model.config``, or a stored training config (a dict as checkpoints held it before the run
+    configuration, read through :func:`~editfollower.config.load_run_config`)."""
+    if not isinstance(run, RunConfig):
+        run = load_run_config({"model_config": model.config.to_dict(), "train_config": dict(run)}, "checkpoint_payload")
     if run.model != model.config:
         raise ValueError(f"checkpoint_payload: the run's model {run.model} is not the model's {model.config}")
     return {
