@@ -60,6 +60,7 @@ import numpy as np
 
 from editfollower import __version__
 from editfollower.checkpoint import dataset_fingerprint
+from editfollower.config import RunConfig, TrainConfig, load_run_config
 from editfollower.discourtesy import METRICS
 from editfollower.errors import DataError, EditFollowerError
 from editfollower.experiments.claims import CLAIM_FILE, claim_run, release_run
@@ -70,7 +71,7 @@ from editfollower.models import MODELS
 from editfollower.presets import Resolved, Settings, baseline_settings, differences, merge, resolve
 from editfollower.run_dir import aims_reached, read_log
 from editfollower.tables import ARCHITECTURES
-from editfollower.train import RunConfig, TrainConfig, load_run_config, train
+from editfollower.train import train
 from editfollower.types import Event
 
 #: How the line of ``benchmark.md`` on the invocation's time begins (:func:`rebuild_tables` replaces it).
