@@ -42,11 +42,11 @@ from editfollower.experiments.evaluate import (
     format_evaluation,
 )
 from editfollower.experiments.jsonfiles import write_json
-from editfollower.experiments.recipes import RECIPES, Recipe, recipe_for
 from editfollower.experiments.records import read_results
 from editfollower.metrics import run, spacing_mse
 from editfollower.models import ModelConfig
 from editfollower.models.knob_branch import KNOB_BRANCH
+from editfollower.presets import cell_preset, resolve
 from editfollower.tables import (
     Cell,
     accuracy_table,
@@ -61,7 +61,10 @@ from editfollower.train import TrainConfig, train
 from editfollower.windows import make_windows
 from tests.helpers import make_event
 
-TINY = TrainConfig(epochs=1, batch_size=16, max_windows=32, patience=1)
+#: The benchmark's explicit settings of a quick run, and the same with a small network.
+TINY = {"train": {"epochs": 1, "batch_size": 16, "max_windows": 32, "patience": 1}}
+TINY8 = {**TINY, "model": {"hidden": 8}}
+TINY_CONFIG = TrainConfig(**TINY["train"])
 
 
 def strict_json(text: str) -> dict:
@@ -87,7 +90,7 @@ def checkpoints(events, tmp_path_factory):
         "idm": ModelConfig("idm"),
         "edit": ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8),
     }.items():
-        out[key] = train(RunConfig(config, TINY), events, root / key, progress=False).checkpoint
+        out[key] = train(RunConfig(config, TINY_CONFIG), events, root / key, progress=False).checkpoint
     return out
 
 
@@ -300,13 +303,13 @@ def test_water_level_caps_only_what_does_not_fit():
 
 def test_shards_split_the_runs_and_together_fill_the_tables(events, tmp_path):
     out = tmp_path / "bench"
-    options = dict(seeds=1, models=["idm", "lstm_idm"], metrics=[], train_config=TINY, progress=False)
+    options = dict(seeds=1, models=["idm", "lstm_idm"], metrics=[], settings=TINY8, progress=False)
     lines: list[str] = []
     # balanced by expected training time: the dearer LSTM_IDM is the first share
-    first = run_benchmark(events, out, shard=(0, 2), log=lines.append, **options, model_options={"hidden": 8})
+    first = run_benchmark(events, out, shard=(0, 2), log=lines.append, **options)
     assert first.trained == 1 and [r["run_id"] for r in first.records] == ["seed0/lstm_idm"]
     assert any("tables hold 1 of 2 runs" in line for line in lines)
-    second = run_benchmark(events, out, shard=(1, 2), log=lines.append, **options, model_options={"hidden": 8})
+    second = run_benchmark(events, out, shard=(1, 2), log=lines.append, **options)
     assert second.trained == 1 and sorted(r["run_id"] for r in second.records) == ["seed0/idm", "seed0/lstm_idm"]
     # the shards' results as one: every record once, the counts summed, the tables and results.json rewritten
     both = combine_shards(out, [first, second])
@@ -339,8 +342,8 @@ def test_shards_balance_the_expected_training_time():
 def test_warm_start_waits_for_the_baseline_of_another_shard(events, tmp_path, monkeypatch):
     monkeypatch.setattr(benchmark, "WAIT_POLL_S", 0.05)
     out = tmp_path / "bench"
-    # speed: Edit_IDM (speed) has no recipe, so warm_start alone decides its start
-    options = dict(seeds=1, models=["idm"], metrics=["speed"], train_config=TINY, progress=False, warm_start=True)
+    # speed: Edit_IDM (speed) has no preset, so warm_start alone decides its start
+    options = dict(seeds=1, models=["idm"], metrics=["speed"], settings=TINY, progress=False, warm_start=True)
     lines: list[str] = []
     waited: list[str] = []
     results = {}
@@ -358,8 +361,8 @@ def test_warm_start_waits_for_the_baseline_of_another_shard(events, tmp_path, mo
     edit.join(timeout=120)
     assert not edit.is_alive() and base.trained == 1 and results["edit"].trained == 1
     spec = strict_json((out / "runs/seed0/edit_idm_speed/run.json").read_text())
-    assert spec["train_config"]["warm_start"] == str(out / "runs/seed0/idm/model.pt")
-    assert strict_json((out / "runs/seed0/idm/run.json").read_text())["train_config"]["warm_start"] is None
+    assert spec["run_config"]["train"]["warm_start"] == str(out / "runs/seed0/idm/model.pt")
+    assert strict_json((out / "runs/seed0/idm/run.json").read_text())["run_config"]["train"]["warm_start"] is None
     assert "their same-seed baseline (warm start)" in "\n".join(results["edit"].results().about)
     lines.clear()
     cold = run_benchmark(events, out, log=lines.append, **{**options, "warm_start": False})
@@ -409,7 +412,7 @@ def test_benchmark_waits_for_a_run_another_process_claimed(events, tmp_path, mon
     lines: list[str] = []
     start = time.perf_counter()
     result = run_benchmark(
-        events, out, seeds=1, models=["idm"], metrics=[], train_config=TINY, progress=False, log=lines.append
+        events, out, seeds=1, models=["idm"], metrics=[], settings=TINY, progress=False, log=lines.append
     )
     reaper.join()
     assert any(f"claimed by process {holder.pid}" in line for line in lines)
@@ -420,20 +423,22 @@ def test_benchmark_waits_for_a_run_another_process_claimed(events, tmp_path, mon
 def test_benchmark_end_to_end_and_resume(events, tmp_path):
     out = tmp_path / "bench"
     lines: list[str] = []
-    options = dict(seeds=1, models=["idm", "lstm_idm"], metrics=["headway"], train_config=TINY)
-    first = run_benchmark(
-        events, out, budget_minutes=3.0, model_options={"hidden": 8}, progress=False, log=lines.append, **options
-    )
+    options = dict(seeds=1, models=["idm", "lstm_idm"], metrics=["headway"])
+    first = run_benchmark(events, out, budget_minutes=3.0, settings=TINY8, progress=False, log=lines.append, **options)
     assert first.trained == 4 and first.skipped == 0 and len(first.records) == 4
     specs = {
         leaf: strict_json((out / f"runs/seed0/{leaf}/run.json").read_text())
         for leaf in ("idm", "lstm_idm", "edit_idm_headway", "edit_lstm_idm_headway")
     }
-    budgets = [spec["train_config"]["budget_minutes"] for spec in specs.values()]
+    budgets = [spec["run_config"]["train"]["budget_minutes"] for spec in specs.values()]
     # water-filling: 3 min is far more than these runs need, so none of them is capped
     assert budgets == [None, None, None, None]
-    assert specs["edit_lstm_idm_headway"]["model_config"]["hidden"] == 8
-    assert specs["idm"]["train_config"]["split_seed"] == 0 and specs["idm"]["train_config"]["epochs"] == 1
+    assert specs["edit_lstm_idm_headway"]["run_config"]["model"]["hidden"] == 8
+    assert specs["edit_lstm_idm_headway"]["preset"] == "benchmark/lstm_idm-headway"
+    idm = specs["idm"]["run_config"]["train"]
+    assert idm["split_seed"] == 0 and idm["epochs"] == 1 and specs["idm"]["preset"] is None
+    for leaf in specs:  # every run directory records its resolved configuration
+        assert (out / f"runs/seed0/{leaf}/config.toml").is_file()
     cost = epoch_costs(out)
     idm_seconds = [
         float(row["seconds"]) for row in csv.DictReader(io.StringIO((out / "runs/seed0/idm/log.csv").read_text()))
@@ -464,12 +469,14 @@ def test_benchmark_end_to_end_and_resume(events, tmp_path):
 
     lines.clear()
     # a setting that only Edit_ training reads changed since: only the Edit_ run is said to differ
-    changed = {**options, "train_config": dataclasses.replace(TINY, extra_requests=TINY.extra_requests + 1)}
-    second = run_benchmark(events, out, model_options={"hidden": 8}, progress=False, log=lines.append, **changed)
+    changed = {**TINY8, "train": {**TINY["train"], "extra_requests": TrainConfig.extra_requests + 1}}
+    second = run_benchmark(events, out, settings=changed, progress=False, log=lines.append, **options)
     assert second.trained == 0 and second.skipped == 4
     assert sum("done before, skipped" in line for line in lines) == 4
     differs = [line for line in lines if "trained with" in line]
-    assert len(differs) == 2 and all(f"(trained with extra_requests={TINY.extra_requests})" in d for d in differs)
+    assert len(differs) == 2 and all(
+        f"(trained with extra_requests={TrainConfig.extra_requests})" in d for d in differs
+    )
     assert any("Edit_LSTM_IDM" in d for d in differs) and any("Edit_IDM" in d for d in differs)
     assert (out / "runs/seed0/idm/model.pt").stat().st_mtime_ns == stamp
     assert [r["spacing_mse"] for r in second.records] == [r["spacing_mse"] for r in first.records]
@@ -481,13 +488,14 @@ def test_benchmark_end_to_end_and_resume(events, tmp_path):
     old = strict_json(evaluation.read_text())
     del old["model_config"]["idm_step_correction"]
     write_json(evaluation, old)
-    run_benchmark(events, out, model_options={"hidden": 16}, progress=False, log=lines.append, **options)
+    hidden16 = {**TINY, "model": {"hidden": 16}}
+    run_benchmark(events, out, settings=hidden16, progress=False, log=lines.append, **options)
     (baseline,) = [line for line in lines if "seed 0 LSTM_IDM:" in line]
     assert "done before, skipped (trained with hidden=8, idm_step_correction=False)" in baseline
 
     # an evaluation lost after training: only the evaluation is redone
     (out / "runs/seed0/idm/evaluation.json").unlink()
-    third = run_benchmark(events, out, progress=False, log=lines.append, **options)
+    third = run_benchmark(events, out, settings=TINY, progress=False, log=lines.append, **options)
     assert (
         third.trained == 0
         and third.evaluated == 1
@@ -551,9 +559,14 @@ def test_cli_errors_are_one_line_with_status_2(argv, message, tmp_path, monkeypa
 
 
 def test_architecture_options_reach_only_the_models_they_are_for(tmp_path):
-    options = {"hidden": 8, "idm_per_step": False, "cah": True}
+    settings = {**TINY, "model": {"hidden": 8, "idm_per_step": False, "cah": True}}
     configs = {
-        spec.name: benchmark._run_settings(spec, tmp_path / spec.run_id, TINY, options, lambda s: None)[0]
+        spec.name: benchmark._run_settings(
+            spec,
+            tmp_path / spec.run_id,
+            benchmark.resolve_spec(spec, tmp_path, settings, {}, True, False),
+            lambda s: None,
+        ).model
         for spec in benchmark.plan_runs(["idm", "lstm", "lstm_idm", "transformer"], [], 1)
     }
     assert all(c.hidden == 8 for c in configs.values())
@@ -561,109 +574,112 @@ def test_architecture_options_reach_only_the_models_they_are_for(tmp_path):
     assert [n for n, c in configs.items() if not c.idm_per_step] == ["lstm_idm"]
 
 
-def test_a_baseline_takes_its_jerk_term_from_its_recipe_never_from_the_edit_runs_shared_settings(tmp_path):
-    """The shared comfort terms are the Edit_ runs'; a baseline's recipe (key (architecture, None)) may give it a
-    jerk term of its own, which the paper's recorded anchor and another architecture than its own drop."""
-    shared = dataclasses.replace(TINY, comfort_weight=1.0, jerk_weight=10.0)
+def test_a_baseline_takes_no_jerk_term_from_the_edit_runs_shared_settings(tmp_path):
+    """The shared comfort terms are the Edit_ runs': a baseline trains without the shared jerk term, the Edit_
+    runs with it (over their presets', where they have one)."""
+    shared = {"train": {**TINY["train"], "comfort_weight": 1.0, "jerk_weight": 30.0}}
     specs = {s.run_id.split("/")[1]: s for s in benchmark.plan_runs(["idm", "lstm_idm"], ["speed"], 1)}
-    smooth = {("lstm_idm", None): Recipe({"jerk_weight": 30.0}, measured_on={"idm_per_step": True, "cah": False})}
 
-    def jerk(run: str, config: TrainConfig = shared, recipes=smooth, options=None) -> float:
-        return benchmark._with_recipe(specs[run], config, False, recipes, options or {})[0].jerk_weight
+    def jerk(run: str, settings=shared, job=None) -> float:
+        return benchmark.resolve_spec(specs[run], tmp_path, settings, job or {}, True, False).run.train.jerk_weight
 
-    assert jerk("lstm_idm") == 30.0 and jerk("idm") == 0.0
-    assert jerk("edit_lstm_idm_speed") == jerk("edit_idm_speed") == 10.0
-    assert jerk("lstm_idm", recipes=RECIPES) == jerk("lstm_idm", recipes={}) == 0.0  # the default has none
-    assert jerk("lstm_idm", dataclasses.replace(shared, anchor="recorded")) == 0.0
-    # measured per step on plain IDM: a per-event or ACC-model LSTM_IDM trains without it; hidden is not named
-    assert jerk("lstm_idm", options={"idm_per_step": False}) == jerk("lstm_idm", options={"cah": True}) == 0.0
-    assert jerk("lstm_idm", options={"hidden": 8}) == 30.0
-    own_config, _, own_options = benchmark._with_recipe(specs["lstm_idm"], shared, False, smooth, {})
-    saved = benchmark._run_settings(specs["lstm_idm"], tmp_path / "run", own_config, own_options, lambda s: None)[1]
-    assert saved.jerk_weight == 30.0
-    assert strict_json((tmp_path / "run/run.json").read_text())["train_config"]["jerk_weight"] == 30.0
+    assert jerk("lstm_idm") == jerk("idm") == 0.0
+    assert jerk("edit_lstm_idm_speed") == jerk("edit_idm_speed") == 30.0  # explicit: over the preset's 10
+    assert jerk("lstm_idm", settings={}, job=shared) == 0.0 and jerk("edit_idm_speed", settings={}, job=shared) == 30.0
+    resolved = benchmark.resolve_spec(specs["edit_lstm_idm_speed"], tmp_path, shared, {}, True, False)
+    assert resolved.overridden == ("train.jerk_weight=30 (preset 10)",)
+    saved = benchmark._run_settings(specs["edit_lstm_idm_speed"], tmp_path / "run", resolved, lambda s: None)
+    assert saved.train.jerk_weight == 30.0
+    stored = strict_json((tmp_path / "run/run.json").read_text())
+    assert stored["run_config"]["train"]["jerk_weight"] == 30.0 and stored["overridden"] == list(resolved.overridden)
 
 
-def test_the_lstm_idm_recipes_reach_only_the_per_step_plain_idm_model_they_were_measured_on():
-    per_step = recipe_for("lstm_idm", "headway", "history")
+def test_the_lstm_idm_presets_reach_only_the_per_step_plain_idm_model_they_were_measured_on():
+    per_step = cell_preset("lstm_idm", "headway")
     assert per_step is not None and per_step.fits({}) and per_step.fits({"hidden": 8})
-    assert recipe_for("lstm_idm", "headway", "history", options={"idm_per_step": False}) is None
-    assert recipe_for("lstm_idm", "speed", "history", options={"cah": True}) is None
-    assert recipe_for("lstm_idm", "headway", "history", options={"idm_step_correction": False}) is None
-    assert recipe_for("lstm_idm", "speed", "history", options={"idm_per_step": False}) is None
-    assert recipe_for("lstm", "headway", "history", options={"cah": True}) is not None  # it names no options
+    assert resolve("lstm_idm", "headway", {"model": {"idm_per_step": False}}).preset is None
+    assert resolve("lstm_idm", "speed", {"model": {"cah": True}}).preset is None
+    assert resolve("lstm_idm", "headway", {"model": {"idm_step_correction": False}}).preset is None
+    assert resolve("lstm_idm", "speed", {"model": {"idm_per_step": False}}).preset is None
+    assert resolve("lstm", "headway", {"model": {"cah": True}}).preset is not None  # it names no options
 
 
-def test_the_speed_and_acceleration_edit_transformers_train_knob_only_with_a_knob_branch():
+def test_the_speed_and_acceleration_edit_transformers_train_knob_only_with_a_knob_branch(tmp_path):
     """Both Transformer knobs of the paper's speed and acceleration metrics train warm and knob-only with a branch
     of width 32 (docs/results.md, "The knob branch" and "The speed Edit_Transformer with a knob branch"), and the
     paper's recorded anchor trains them with the shared settings."""
-    shared = dataclasses.replace(TINY, comfort_weight=1.0, jerk_weight=10.0)
+    shared = {"train": {**TINY["train"], "comfort_weight": 1.0, "jerk_weight": 10.0}}
     for spec in benchmark.plan_runs(["transformer"], ["speed", "acceleration"], 1):
         if not spec.conditioned:
             continue
-        config, warm, model = benchmark._with_recipe(spec, shared, False, RECIPES, {})
-        assert warm and config.knob_only and model == {"request": "relative", "knob_branch": 32}, spec.run_id
+        resolved = benchmark.resolve_spec(spec, tmp_path, {}, shared, True, False)
+        config, model = resolved.run.train, resolved.run.model
+        assert resolved.warm_start and config.knob_only and (model.request, model.knob_branch) == ("relative", 32)
         assert (config.lr, config.comfort_weight, config.knob_safety_weight) == (0.003, 10.0, 0.1667)
-        assert config.jerk_weight == 10.0 and config.epochs == TINY.epochs  # the shared settings beneath
-        paper = benchmark._with_recipe(spec, dataclasses.replace(shared, anchor="recorded"), False, RECIPES, {})
-        assert paper == (dataclasses.replace(shared, anchor="recorded"), False, {})
+        assert config.jerk_weight == 10.0 and config.epochs == TINY_CONFIG.epochs  # the shared settings beneath
+        paper = {"train": {**shared["train"], "anchor": "recorded"}}
+        plain = benchmark.resolve_spec(spec, tmp_path, {}, paper, True, False)
+        assert plain.preset is None and plain.run.train == dataclasses.replace(
+            TrainConfig(**paper["train"]), seed=0, split_seed=0
+        )
 
 
-def test_knob_only_recipes_at_ten_times_the_shared_learning_rate():
+def test_knob_only_presets_at_ten_times_the_default_learning_rate():
     # the speed Edit_LSTM_IDM, the jerk Edit_Transformer and the jerk Edit_IDM (docs/results.md, "Knob-only at a
     # higher learning rate"); the jerk Transformer with the headway one's knob safety, for 12 epochs
     for key in (("lstm_idm", "speed"), ("transformer", "jerk"), ("idm", "jerk")):
-        recipe = recipe_for(*key, "history")
-        assert recipe is not None and recipe.warm_start and recipe.train["knob_only"], key
-        assert recipe.train["lr"] == 10 * TrainConfig.lr, key
-    jerk = RECIPES[("transformer", "jerk")]
-    assert jerk.train["epochs"] == 12
-    assert jerk.train["knob_safety_weight"] == RECIPES[("transformer", "headway")].train["knob_safety_weight"]
+        preset = cell_preset(*key)
+        assert preset is not None and preset.warm_start and preset.settings["train"]["knob_only"], key
+        assert preset.settings["train"]["lr"] == 10 * TrainConfig.lr, key
+    jerk = cell_preset("transformer", "jerk").settings["train"]
+    assert jerk["epochs"] == 12
+    assert jerk["knob_safety_weight"] == cell_preset("transformer", "headway").settings["train"]["knob_safety_weight"]
 
 
-def test_recipes_train_the_headway_edit_lstm_warm_and_knob_only(events, tmp_path):
-    """By default the leak-free headway Edit_LSTM trains with its recipe: from its baseline, only the psi weights
-    learning, relative to the observed style, so at factor 1 it drives exactly as the baseline; ``recipes={}``
+def test_presets_train_the_headway_edit_lstm_warm_and_knob_only(events, tmp_path):
+    """By default the leak-free headway Edit_LSTM trains with its preset: from its baseline, only the psi weights
+    learning, relative to the observed style, so at factor 1 it drives exactly as the baseline; ``presets=False``
     and the paper's recorded anchor train it with the shared settings."""
     out = tmp_path / "bench"
-    options = dict(seeds=1, models=["lstm"], metrics=["headway"], model_options={"hidden": 8}, progress=False)
+    options = dict(seeds=1, models=["lstm"], metrics=["headway"], progress=False)
     lines: list[str] = []
-    result = run_benchmark(events, out, train_config=TINY, log=lines.append, **options)
+    result = run_benchmark(events, out, settings=TINY8, log=lines.append, **options)
     spec = strict_json((out / "runs/seed0/edit_lstm_headway/run.json").read_text())
-    assert spec["model_config"]["request"] == "relative"
-    assert spec["train_config"]["warm_start"] == str(out / "runs/seed0/lstm/model.pt")
-    train_config = spec["train_config"]
+    assert spec["run_config"]["model"]["request"] == "relative"
+    assert spec["run_config"]["train"]["warm_start"] == str(out / "runs/seed0/lstm/model.pt")
+    train_config = spec["run_config"]["train"]
     assert train_config["knob_only"] and train_config["knob_safety_weight"] == 20.0
     assert train_config["request_range"] == [0.5, 1.75] and train_config["jerk_weight"] == 10.0
     edit = strict_json((out / "runs/seed0/edit_lstm_headway/evaluation.json").read_text())
     base = strict_json((out / "runs/seed0/lstm/evaluation.json").read_text())
     assert edit["psi_anchor"]["spacing_mse"] == pytest.approx(base["recorded"]["spacing_mse"], rel=1e-6)
     about = "\n".join(result.results().about)
-    assert "Recipe of Edit_LSTM (headway): warm start, request=relative, knob_only=True" in about
-    assert "knob_safety_weight=20, request_range=0.5,1.75" in about
+    assert "- Edit_LSTM (headway): preset benchmark/lstm-headway (docs/results.md#" in about
+    assert "model.request=relative" in about and "train.knob_only=True" in about
+    assert "train.request_range=0.5,1.75" in about and "train.knob_safety_weight=20" in about
+    assert "- LSTM: no preset; model.hidden=8, train.epochs=1" in about
 
     lines.clear()
-    again = run_benchmark(events, out, train_config=TINY, log=lines.append, **options)
+    again = run_benchmark(events, out, settings=TINY8, log=lines.append, **options)
     assert again.skipped == 2 and not any("trained with" in line for line in lines)
-    plain = run_benchmark(events, out, train_config=TINY, log=lines.append, recipes={}, **options)
+    plain = run_benchmark(events, out, settings=TINY8, log=lines.append, presets=False, **options)
     assert plain.skipped == 2 and any("trained with" in line and "knob_only=True" in line for line in lines)
-    assert not any(line.startswith("Recipe of") for line in plain.results().about)
+    assert not any("preset benchmark/" in line for line in plain.results().about)
 
-    paper = dataclasses.replace(TINY, anchor="recorded")
-    run_benchmark(events, tmp_path / "paper", train_config=paper, log=lines.append, **options)
-    spec = strict_json((tmp_path / "paper/runs/seed0/edit_lstm_headway/run.json").read_text())
-    assert spec["train_config"]["warm_start"] is None and not spec["train_config"]["knob_only"]
-    assert spec["model_config"]["request"] == "absolute"
+    paper = {**TINY8, "train": {**TINY["train"], "anchor": "recorded"}}
+    run_benchmark(events, tmp_path / "paper", settings=paper, log=lines.append, **options)
+    spec = strict_json((tmp_path / "paper/runs/seed0/edit_lstm_headway/run.json").read_text())["run_config"]
+    assert spec["train"]["warm_start"] is None and not spec["train"]["knob_only"]
+    assert spec["model"]["request"] == "absolute"
 
 
 def test_the_acceleration_edit_lstm_trains_a_knob_branch_and_drives_as_its_baseline_at_factor_1(events, tmp_path):
     out = tmp_path / "bench"
-    options = dict(seeds=1, models=["lstm"], metrics=["acceleration"], model_options={"hidden": 8}, progress=False)
-    run_benchmark(events, out, train_config=TINY, log=lambda line: None, **options)
-    spec = strict_json((out / "runs/seed0/edit_lstm_acceleration/run.json").read_text())
-    assert spec["model_config"]["knob_branch"] == 32 and spec["model_config"]["request"] == "relative"
-    assert spec["train_config"]["knob_only"] and spec["train_config"]["warm_start"]
+    options = dict(seeds=1, models=["lstm"], metrics=["acceleration"], progress=False)
+    run_benchmark(events, out, settings=TINY8, log=lambda line: None, **options)
+    spec = strict_json((out / "runs/seed0/edit_lstm_acceleration/run.json").read_text())["run_config"]
+    assert spec["model"]["knob_branch"] == 32 and spec["model"]["request"] == "relative"
+    assert spec["train"]["knob_only"] and spec["train"]["warm_start"]
     edit = strict_json((out / "runs/seed0/edit_lstm_acceleration/evaluation.json").read_text())
     base = strict_json((out / "runs/seed0/lstm/evaluation.json").read_text())
     assert edit["psi_anchor"]["spacing_mse"] == pytest.approx(base["recorded"]["spacing_mse"], rel=1e-5)
@@ -674,12 +690,12 @@ def test_the_acceleration_edit_lstm_idm_trains_a_knob_branch_with_its_network_le
     """Its recipe: warm, a knob branch, every weight learning (not knob-only), so the fine-tuned network departs
     from its baseline's while the branch's heads learn from zero."""
     out = tmp_path / "bench"
-    options = dict(seeds=1, models=["lstm_idm"], metrics=["acceleration"], model_options={"hidden": 8}, progress=False)
-    run_benchmark(events, out, train_config=TINY, log=lambda line: None, **options)
-    spec = strict_json((out / "runs/seed0/edit_lstm_idm_acceleration/run.json").read_text())
-    assert spec["model_config"]["knob_branch"] == 32 and spec["model_config"]["request"] == "relative"
-    assert not spec["train_config"]["knob_only"] and spec["train_config"]["warm_start"]
-    assert spec["train_config"]["lr"] == 0.003
+    options = dict(seeds=1, models=["lstm_idm"], metrics=["acceleration"], progress=False)
+    run_benchmark(events, out, settings=TINY8, log=lambda line: None, **options)
+    spec = strict_json((out / "runs/seed0/edit_lstm_idm_acceleration/run.json").read_text())["run_config"]
+    assert spec["model"]["knob_branch"] == 32 and spec["model"]["request"] == "relative"
+    assert not spec["train"]["knob_only"] and spec["train"]["warm_start"]
+    assert spec["train"]["lr"] == 0.003
     edit = load_checkpoint(out / "runs/seed0/edit_lstm_idm_acceleration/model.pt").model.state_dict()
     base = load_checkpoint(out / "runs/seed0/lstm_idm/model.pt").model.state_dict()
     assert not torch.equal(edit["encoder.weight_hh_l0"], base["encoder.weight_hh_l0"])  # the network learned
