@@ -63,7 +63,7 @@ def test_criteria_options_reach_the_loader(tmp_path):
         ),
         (
             ["train", "bundled", "--model", "lstm", "--courtesy", "speed", "--knob-branch", "-3", "--out", "r"],
-            "knob_branch must be a width",
+            "knob_branch (--knob-branch) must be a width",
         ),
         (
             ["benchmark", "bundled", "--knob-branch", "8", "--request", "absolute", "--out", "r"],
@@ -195,14 +195,11 @@ def test_pipeline_data_stages_write_every_file(tmp_path, capsys):
 
 def test_the_whole_pipeline_ends_with_a_report(tmp_path, capsys):
     """Every stage of the main command, with tiny models (the real one trains for minutes)."""
-    from editfollower import cli
-    from editfollower.pipeline import DEFAULT_BUDGET_MINUTES, MAIN_JOB_SEEDS, run_pipeline
-    from editfollower.train import TrainConfig
+    from editfollower.pipeline import run_pipeline
 
-    assert (cli.DEFAULT_PIPELINE_BUDGET, cli.DEFAULT_PIPELINE_SEEDS) == (DEFAULT_BUDGET_MINUTES, MAIN_JOB_SEEDS)
     out = tmp_path / "run"
-    tiny = TrainConfig(epochs=1, batch_size=64, max_windows=64)
-    files = run_pipeline(out, seeds=1, progress=False, workers=1, train_config=tiny, model_options={"hidden": 8})
+    tiny = {"train": {"epochs": 1, "batch_size": 64, "max_windows": 64}, "model": {"hidden": 8}}
+    files = run_pipeline(out, seeds=1, progress=False, workers=1, settings=tiny)
     printed = capsys.readouterr().out
     assert f"Report: {out / 'report.html'}" in printed
     runs = out / "benchmark" / "runs" / "seed0"
@@ -212,9 +209,13 @@ def test_the_whole_pipeline_ends_with_a_report(tmp_path, capsys):
         "idm",
         "lstm_idm",
     ]
-    assert not json.loads((runs / "lstm_idm" / "run.json").read_text())["model_config"]["idm_per_step"]
-    edit = json.loads((runs / "edit_lstm_idm_headway" / "run.json").read_text())["train_config"]
-    assert edit["warm_start"] is None and not edit["knob_only"]  # the benchmark's recipe is not the main job's
+    assert not json.loads((runs / "lstm_idm" / "run.json").read_text())["run_config"]["model"]["idm_per_step"]
+    edit = json.loads((runs / "edit_lstm_idm_headway" / "run.json").read_text())
+    assert edit["preset"] is None  # the benchmark's preset fits the per-step plain-IDM model, not the main job's
+    assert edit["run_config"]["train"]["warm_start"] is None and not edit["run_config"]["train"]["knob_only"]
+    assert edit["run_config"]["train"]["jerk_weight"] == 10.0 and edit["run_config"]["model"]["cah"]
+    base = json.loads((runs / "lstm_idm" / "run.json").read_text())["run_config"]["train"]
+    assert base["jerk_weight"] == 0.0 and base["comfort_weight"] == 1.0  # no jerk term for a baseline
     assert (out / "benchmark" / "table_accuracy.md").is_file()
     summary = (out / "controllability" / "summary.csv").read_text().splitlines()
     assert len(summary) == 1 + 2  # a header and the two Edit_ models of the headway knob
@@ -275,20 +276,24 @@ def test_simulate_writes_trajectories_for_each_psi(tmp_path, capsys):
 
 def test_anchor_flag_reaches_the_train_config():
     from editfollower.cli import build_parser
-    from editfollower.cli_commands import train_config_from_args
+    from editfollower.cli_config import settings_from_args
+    from editfollower.presets import resolve
 
     parser = build_parser()
     train = ["train", "bundled", "--model", "lstm", "--courtesy", "speed", "--out", "x"]
+
+    def config(argv):
+        return resolve("lstm", "speed", settings_from_args(parser.parse_args(argv))).run.train
+
     for verb in (train, ["benchmark", "b", "--out", "x"]):
-        assert train_config_from_args(parser.parse_args(verb)).anchor == "history"
-        assert train_config_from_args(parser.parse_args([*verb, "--anchor", "recorded"])).anchor == "recorded"
+        assert config(verb).anchor == "history"
+        assert config([*verb, "--anchor", "recorded"]).anchor == "recorded"
     with pytest.raises(SystemExit):
         parser.parse_args([*train, "--anchor", "future"])
-    assert train_config_from_args(parser.parse_args([*train, "--warm-start", "b.pt"])).warm_start == "b.pt"
+    assert config([*train, "--warm-start", "b.pt"]).warm_start == "b.pt"
     bench = parser.parse_args(["benchmark", "b", "--out", "x", "--warm-start"])
-    assert bench.warm_start_runs and train_config_from_args(bench).warm_start is None
-    assert train_config_from_args(bench).knob_only is False
-    assert train_config_from_args(parser.parse_args([*train, "--warm-start", "b.pt", "--knob-only"])).knob_only
+    assert bench.warm_start_runs and settings_from_args(bench) == {}
+    assert config([*train, "--warm-start", "b.pt", "--knob-only"]).knob_only
 
 
 def test_benchmark_knob_only_needs_a_warm_start(tmp_path, capsys):

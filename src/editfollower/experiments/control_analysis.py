@@ -45,7 +45,7 @@ from editfollower.errors import DataError, EditFollowerError
 from editfollower.experiments.control_summary import SUMMARY_COLUMNS
 from editfollower.experiments.evaluate import evaluation_windows
 from editfollower.losses import request_anchor
-from editfollower.metrics import FACTORS, Sweep, behaved, sweep
+from editfollower.metrics import FACTORS, Sweep, behaved, run, sweep
 from editfollower.physics import IDM_DEFAULTS, Rollout
 from editfollower.types import Event
 from editfollower.windows import HISTORY_S, HZ, WindowBatch
@@ -354,12 +354,12 @@ def analyse_checkpoint(
 ) -> ModelControllability:
     """Sweep, case events and sine-wave case of one ``Edit_`` checkpoint (see the module docstring)."""
     factors = check_factors(factors)
-    run = checkpoint.run_config
-    mode, smooth = run.windows.courtesy_mode, run.windows.smooth
+    stored = checkpoint.run_config
+    mode, smooth = stored.windows.courtesy_mode, stored.windows.smooth
     metric = checkpoint.config.metric
     chosen, windows = evaluation_windows(checkpoint, events, split)
     torch.manual_seed(0)  # nothing should draw at evaluation; a stray dropout cannot vary the numbers
-    base = request_anchor(checkpoint.model, windows, run.train.anchor, mode, smooth)  # as the model was trained
+    base = request_anchor(checkpoint.model, windows, stored.train.anchor, mode, smooth)  # as the model was trained
     s = sweep(checkpoint.model, windows, base, metric, factors=factors, mode=mode, smooth=smooth)
     event_ids = tuple(chosen[int(i)].event_id for i in windows.event_index)
 
@@ -407,7 +407,7 @@ def analyse_checkpoint(
         name=checkpoint.config.name,
         metric=metric,
         split=split,
-        split_seed=run.train.split_seed,
+        split_seed=stored.train.split_seed,
         event_ids=event_ids,
         same_data=same,
         summary=summary,

@@ -99,20 +99,20 @@ def _courtesy_pair(behaved_psi: torch.Tensor, recorded: torch.Tensor) -> dict[st
 def evaluation_windows(checkpoint: Checkpoint, events: Sequence[Event], split: str) -> tuple[list[Event], WindowBatch]:
     """The events of ``split`` (the checkpoint's split seed) and their evaluation windows: each event's first
     history + horizon, with the checkpoint's window settings (what every evaluation and sweep runs on)."""
-    run = checkpoint.run_config
-    seed = run.train.split_seed
+    stored = checkpoint.run_config
+    seed = stored.train.split_seed
     chosen = select_split(events, split, seed)
     if not chosen:
         raise DataError(f"the {split} split (seed {seed}) of these {len(events)} events is empty")
     try:
         windows = make_windows(
             chosen,
-            hz=run.windows.hz,
-            history_s=run.windows.history_s,
-            horizon_s=run.windows.horizon_s,
+            hz=stored.windows.hz,
+            history_s=stored.windows.history_s,
+            horizon_s=stored.windows.horizon_s,
             stride_s=None,
-            mode=run.windows.courtesy_mode,
-            smooth=run.windows.smooth,
+            mode=stored.windows.courtesy_mode,
+            smooth=stored.windows.smooth,
         )
     except ValueError as error:
         raise DataError(f"no evaluation window in the {split} split: {error}") from None
