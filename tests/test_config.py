@@ -133,7 +133,7 @@ def test_every_field_has_help_and_is_reachable_by_a_flag_and_by_set():
                 value = f.metadata["choices"][-1]
             elif value is None:
                 value = {"budget_minutes": "2", "max_windows": "7", "warm_start": "b.pt", "device": "cpu"}[f.name]
-            flag = flag_name(f.name) if not isinstance(f.default, bool) else flag_name(f.name)
+            flag = flag_name(f.name)
             argv = [flag] if isinstance(f.default, bool) else [flag, value]
             by_flag = settings_from_args(parser.parse_args([*TRAIN, *argv]))
             by_set = settings_from_args(parser.parse_args([*TRAIN, "--set", f"{section}.{f.name}={value}"]))

@@ -49,14 +49,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from editfollower import __version__
 from editfollower.checkpoint import dataset_fingerprint
@@ -66,59 +63,45 @@ from editfollower.errors import DataError, EditFollowerError
 from editfollower.experiments.claims import CLAIM_FILE, claim_run, release_run
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
 from editfollower.experiments.jsonfiles import read_json, write_json
+from editfollower.experiments.plan import (
+    BUDGET_FRACTION,
+    EPOCH_SECONDS,
+    MODEL_NAMES,
+    RunSpec,
+    budget_share,
+    check_names,
+    epoch_costs,
+    plan_runs,
+    shard_runs,
+    water_level,
+)
 from editfollower.experiments.records import RESULTS_JSON, Results, read_results, write_results
-from editfollower.models import MODELS
 from editfollower.presets import Resolved, Settings, baseline_settings, differences, merge, resolve
 from editfollower.run_dir import aims_reached, read_log
-from editfollower.tables import ARCHITECTURES
 from editfollower.train import train
 from editfollower.types import Event
 
+#: The plan's names (:mod:`editfollower.experiments.plan`), importable from here as before.
+__all__ = [
+    "BUDGET_FRACTION",
+    "EPOCH_SECONDS",
+    "MODEL_NAMES",
+    "BenchmarkResult",
+    "RunSpec",
+    "Setup",
+    "check_names",
+    "collect_records",
+    "combine_shards",
+    "epoch_costs",
+    "plan_runs",
+    "rebuild_tables",
+    "resolve_spec",
+    "run_benchmark",
+    "shard_runs",
+    "water_level",
+]
 #: How the line of ``benchmark.md`` on the invocation's time begins (:func:`rebuild_tables` replaces it).
 INVOCATION_LINE = "This invocation:"
-#: Architectures of the benchmark, in table order.
-MODEL_NAMES: tuple[str, ...] = tuple(ARCHITECTURES)
-#: Share of the time left that goes to training; the rest covers windows and evaluation.
-BUDGET_FRACTION = 0.9
-#: Seconds per training epoch of (architecture, Edit_) on the bundled FHWA events (about 1600 training windows,
-#: default settings: five extra psi requests for Edit_), medians of the 5-seed benchmark's epochs, two processes
-#: of one thread on a 2-core machine (the pipeline's setting): the prior by which the budget is shared out.
-EPOCH_SECONDS: dict[tuple[str, bool], float] = {
-    ("idm", False): 0.8,
-    ("idm", True): 1.0,  # Edit_IDM: about 1.2x IDM, measured side by side
-    ("lstm", False): 1.6,
-    ("lstm", True): 5.7,
-    ("lstm_idm", False): 1.6,
-    ("lstm_idm", True): 5.7,
-    ("transformer", False): 10.4,
-    ("transformer", True): 48.0,
-}
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    """One training run of the benchmark: an architecture, a psi metric (None: the baseline) and a seed."""
-
-    name: str
-    metric: str | None
-    seed: int
-
-    @property
-    def conditioned(self) -> bool:
-        """True for an ``Edit_`` model."""
-        return self.metric is not None
-
-    @property
-    def run_id(self) -> str:
-        """``seed0/lstm`` or ``seed0/edit_lstm_headway``: the run's directory under ``OUT/runs``."""
-        leaf = self.name if self.metric is None else f"edit_{self.name}_{self.metric}"
-        return f"seed{self.seed}/{leaf}"
-
-    @property
-    def label(self) -> str:
-        """``Edit_LSTM_IDM (headway)`` or ``LSTM_IDM``."""
-        base = ARCHITECTURES.get(self.name, self.name)
-        return f"Edit_{base} ({self.metric})" if self.metric else base
 
 
 @dataclass(frozen=True)
@@ -186,89 +169,6 @@ class BenchmarkResult:
 def training_minutes(records: Sequence[dict[str, Any]]) -> float:
     """The training time [min] summed over the runs of ``records`` (a run without one counts 0)."""
     return sum(r["train_seconds"] or 0.0 for r in records) / 60
-
-
-def check_names(models: Sequence[str], metrics: Sequence[str]) -> None:
-    """Refuse unknown architectures or psi metrics with one message listing the valid ones."""
-    unknown = [m for m in models if m not in MODELS]
-    if unknown:
-        raise EditFollowerError(f"unknown model {unknown[0]!r}; models: {', '.join(MODELS)}")
-    unknown = [m for m in metrics if m not in METRICS]
-    if unknown:
-        raise EditFollowerError(f"unknown psi metric {unknown[0]!r}; metrics: {', '.join(METRICS)}")
-
-
-def plan_runs(models: Sequence[str], metrics: Sequence[str], seeds: int, first_seed: int = 0) -> list[RunSpec]:
-    """Every run, seed by seed (``first_seed`` ... ``first_seed + seeds - 1``): the baselines (table order), then
-    the Edit_ models metric by metric."""
-    check_names(models, metrics)
-    if seeds < 1:
-        raise EditFollowerError(f"--seeds must be at least 1, got {seeds}")
-    ordered = [m for m in MODEL_NAMES if m in models] + [m for m in models if m not in MODEL_NAMES]
-    runs = []
-    for seed in range(first_seed, first_seed + seeds):
-        runs += [RunSpec(name, None, seed) for name in ordered]
-        for metric in [m for m in METRICS if m in metrics]:
-            runs += [RunSpec(name, metric, seed) for name in ordered]
-    return runs
-
-
-def shard_runs(runs: Sequence[RunSpec], shards: int) -> list[list[RunSpec]]:
-    """``runs`` split into ``shards`` shares of about equal expected training time, each in plan order.
-
-    Longest first: each run, dearest first by its :data:`EPOCH_SECONDS` prior, goes to the share with the least
-    so far (ties: the lower index). Priors only, not this directory's measurements, so that every process of a
-    sharded benchmark computes the same shares. A round robin over the plan put every dear ``Edit_`` run of the
-    main job on one worker.
-    """
-    fallback = max(EPOCH_SECONDS.values())
-    cost = [EPOCH_SECONDS.get((r.name, r.conditioned), fallback) for r in runs]
-    loads = [0.0] * shards
-    shares: list[list[int]] = [[] for _ in range(shards)]
-    for i in sorted(range(len(runs)), key=lambda i: -cost[i]):  # stable: plan order among equal costs
-        lightest = min(range(shards), key=lambda s: (loads[s], s))
-        shares[lightest].append(i)
-        loads[lightest] += cost[i]
-    return [[runs[i] for i in sorted(share)] for share in shares]
-
-
-def epoch_costs(out: str | Path) -> Callable[[str, bool], float]:
-    """``cost(name, conditioned)``: seconds per epoch, measured (mean of the ``seconds`` column of every
-    ``log.csv`` under ``out/runs`` of that kind) or, for a kind not yet measured, its prior scaled by the median
-    measured/prior ratio of the kinds that are (1 when none is)."""
-    samples: dict[tuple[str, bool], list[float]] = {}
-    for log_path in Path(out).glob("runs/seed*/*/log.csv"):
-        spec = log_path.parent / "run.json"
-        try:
-            model = load_run_config(json.loads(spec.read_text()), spec).model
-        except (OSError, ValueError):
-            continue  # a run being written or foreign files: no measurement
-        seconds = [row["seconds"] for row in read_log(log_path) if math.isfinite(row["seconds"])]
-        samples.setdefault((model.name, model.conditioned), []).extend(seconds)
-    measured = {kind: float(np.mean(v)) for kind, v in samples.items() if v}
-    ratios = [measured[k] / EPOCH_SECONDS[k] for k in measured if k in EPOCH_SECONDS]
-    scale = float(np.median(ratios)) if ratios else 1.0
-    fallback = max(EPOCH_SECONDS.values())
-
-    def cost(name: str, conditioned: bool) -> float:
-        kind = (name, conditioned)
-        return measured.get(kind, EPOCH_SECONDS.get(kind, fallback) * scale)
-
-    return cost
-
-
-def water_level(needs: Sequence[float], budget: float) -> float:
-    """The cap c with ``sum(min(need, c)) == budget`` (infinity when every need fits), in the units of both."""
-    if sum(needs) <= budget:
-        return math.inf
-    ordered = sorted(needs)
-    spent = 0.0
-    for i, need in enumerate(ordered):
-        level = (budget - spent) / (len(ordered) - i)  # share left for each run not yet capped
-        if need >= level:
-            return level
-        spent += need
-    return ordered[-1]
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -451,20 +351,6 @@ def _run_settings(
     return run
 
 
-def _budget_share(
-    out: Path, spec: RunSpec, pending: Sequence[RunSpec], epochs: int, seconds_left: float
-) -> float | None:
-    """The training budget [min] of ``spec`` by water-filling ``seconds_left`` over the ``pending`` runs (see the
-    module docstring); None when the run's every epoch fits."""
-    cost = epoch_costs(out)
-    needs = [epochs * cost(p.name, p.conditioned) for p in pending]
-    cap = water_level(needs, BUDGET_FRACTION * max(seconds_left, 0.0))
-    epoch = cost(spec.name, spec.conditioned)
-    if epochs * epoch <= cap:
-        return None
-    return max(cap - epoch, cap / 2, 1e-3) / 60  # capped: less one epoch (the overshoot), at least one or two
-
-
 def _training(
     run_dir: Path, run: RunConfig, events: Sequence[Event], progress: bool, say: Callable[[str], None]
 ) -> tuple[dict[str, Any], bool]:
@@ -587,19 +473,9 @@ def run_benchmark(
     fingerprint = dataset_fingerprint(events)
     resolve_one = lambda spec: resolve_spec(spec, out, settings, shared, presets, warm_start)  # noqa: E731
     epochs = resolve_one(RunSpec(runs[0].name, None, 0)).run.train.epochs
-    setup = Setup(
-        len(runs),
-        seeds,
-        len(events),
-        fingerprint,
-        tuple(models),
-        tuple(metrics),
-        budget_minutes,
-        merge(shared, settings),
-        {},
-        warm_start,
-        _config_lines([r.name for r in runs if r.seed == first_seed and r.metric is None], metrics, resolve_one),
-    )
+    lines = _config_lines([r.name for r in runs if r.seed == first_seed and r.metric is None], metrics, resolve_one)
+    asked = (tuple(models), tuple(metrics), budget_minutes, merge(shared, settings), {}, warm_start, lines)
+    setup = Setup(len(runs), seeds, len(events), fingerprint, *asked)
     trained = skipped = evaluated = 0
     pending = [spec for spec in mine if not _finished(out / "runs" / spec.run_id)]
 
@@ -607,7 +483,7 @@ def run_benchmark(
         if budget_minutes is None:
             return None
         left = 60 * budget_minutes - (time.perf_counter() - start)  # [s]
-        return _budget_share(out, spec, pending, epochs, left)
+        return budget_share(out, spec, pending, epochs, left)
 
     budget_text = "no time budget" if budget_minutes is None else f"budget {budget_minutes:g} min"
     log(
@@ -623,7 +499,20 @@ def run_benchmark(
         if done[3]:
             log(f"{prefix}: {done[3]} [{(time.perf_counter() - start) / 60:.1f} min]")
 
-    seconds = time.perf_counter() - start
+    return _finish(out, runs, setup, (trained, skipped, evaluated), time.perf_counter() - start, log)
+
+
+def _finish(
+    out: Path,
+    runs: Sequence[RunSpec],
+    setup: Setup,
+    counts: tuple[int, int, int],
+    seconds: float,
+    log: Callable[[str], None],
+) -> BenchmarkResult:
+    """The records of the plan's runs done so far and the tables; ``counts``: (trained, skipped, evaluated),
+    ``seconds``: the invocation's wall time [s]."""
+    trained, skipped, evaluated = counts
     wanted = {spec.run_id for spec in runs}
     records = [r for r in collect_records(out) if r["run_id"] in wanted]
     if len(records) < len(runs):
@@ -635,6 +524,7 @@ def run_benchmark(
         f"{skipped} skipped"
     )
     log(f"tables: {result.files['benchmark_md']}")
+    budget_minutes = setup.budget_minutes
     if budget_minutes is not None and seconds > 60 * budget_minutes * 1.05:
         log(f"note: over the {budget_minutes:g} min budget (training checks its budget after each epoch)")
     return result
