@@ -207,14 +207,7 @@ def batch_loss(
     b = len(batch)
     mask, dt = batch.mask, batch.dt
     if not config.conditioned:
-        out = model(batch.history, batch.leader_speed, dt)
-        speed, spacing = masked_mse(out.speed, batch.speed, mask), masked_mse(out.gap, batch.gap, mask)
-        safety = safety_penalty(out, mask)
-        total = speed + spacing + SAFETY_WEIGHT * safety
-        if jerk_weight:
-            total = total + jerk_weight * mean_square_jerk(out.acceleration, mask, dt).mean()
-        zero = speed.new_zeros(())
-        return LossTerms(total, speed, spacing, zero, zero, safety, zero)
+        return _baseline_loss(model, batch, jerk_weight)
     requests = psi_requests(request_anchor(core, batch, anchor, mode, smooth), extra_requests, request_range, generator)
     repeat = 1 + extra_requests
     history = batch.history.repeat(repeat, 1, 1)
@@ -235,10 +228,42 @@ def batch_loss(
     total = speed + spacing + SAFETY_WEIGHT * safety
     if not leak_free:
         total = speed + spacing + alpha * (courtesy + extra_requests * courtesy_extra) + SAFETY_WEIGHT * safety
-    knob = speed.new_zeros(())
     reference = behaved[:b].detach() if leak_free else behaved[:b]  # leak-free: the recording alone moves it
     moved = behaved[b:] - reference.repeat(extra_requests)
     turned = wanted[b:] - wanted[:b].repeat(extra_requests)
+    weights = (knob_weight, rank_weight, rank_margin, comfort_weight, jerk_weight, knob_safety_weight)
+    total, knob = _knob_terms(total, out, (moved, turned), (leader, all_mask, b, extra_requests, dt), weights)
+    return LossTerms(total, speed, spacing, courtesy, courtesy_extra, safety, knob)
+
+
+def _baseline_loss(model: torch.nn.Module, batch: WindowBatch, jerk_weight: float) -> LossTerms:
+    """A baseline's loss of one batch: its one rollout's speed + spacing MSE and safety, and the jerk term."""
+    mask, dt = batch.mask, batch.dt
+    out = model(batch.history, batch.leader_speed, dt)
+    speed, spacing = masked_mse(out.speed, batch.speed, mask), masked_mse(out.gap, batch.gap, mask)
+    safety = safety_penalty(out, mask)
+    total = speed + spacing + SAFETY_WEIGHT * safety
+    if jerk_weight:
+        total = total + jerk_weight * mean_square_jerk(out.acceleration, mask, dt).mean()
+    zero = speed.new_zeros(())
+    return LossTerms(total, speed, spacing, zero, zero, safety, zero)
+
+
+def _knob_terms(
+    total: Tensor,
+    out: Rollout,
+    change: tuple[Tensor, Tensor],
+    rows: tuple[Tensor, Tensor, int, int, float],
+    weights: tuple[float, float, float, float, float, float],
+) -> tuple[Tensor, Tensor]:
+    """``total`` with the knob, direction, comfort, jerk and knob-safety terms added (in that order, as
+    :func:`batch_loss` documents them), and the knob term. ``change``: (behaved move, requested move) of the
+    extra requests (E*B,) standardized; ``rows``: (leader speed (R*B, F), mask (R*B, F), B, E, dt);
+    ``weights``: (knob, rank, rank margin, comfort, jerk, knob safety)."""
+    moved, turned = change
+    leader, all_mask, b, extra_requests, dt = rows
+    knob_weight, rank_weight, rank_margin, comfort_weight, jerk_weight, knob_safety_weight = weights
+    knob = total.new_zeros(())
     if extra_requests and knob_weight:
         knob = ((moved - turned) ** 2).mean()
         total = total + knob_weight * extra_requests * knob
@@ -251,4 +276,4 @@ def batch_loss(
     if extra_requests and knob_safety_weight:
         extras = out.rows(slice(b, None))
         total = total + knob_safety_weight * extra_requests * knob_safety(extras, leader[b:], all_mask[b:])
-    return LossTerms(total, speed, spacing, courtesy, courtesy_extra, safety, knob)
+    return total, knob

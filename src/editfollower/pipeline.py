@@ -23,6 +23,7 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
@@ -140,6 +141,49 @@ def _called_from_cli() -> bool:
     return Path(sys.argv[0]).name == "editfollower" or (len(sys.argv) > 1 and sys.argv[1] == "pipeline")
 
 
+def _data_stages(
+    out: Path, seed: int, progress: bool, stages: int, stage_done: Callable[[str], None]
+) -> tuple[list, dict[str, Path]]:
+    """Stages 1-3: extract the bundled events, label them, summarise them (split seed ``seed``); the events and
+    the files written."""
+    dataset = bundled("fhwa")
+    criteria = Criteria()
+    print(f"[1/{stages}] extract {dataset.name}: {dataset.description}")
+    events = load_events(dataset.source, dataset.path, criteria, progress=progress)
+    files = {"events": out / "events.parquet"}
+    write_events(
+        files["events"],
+        events,
+        {
+            "source": dataset.source,
+            "criteria": vars(criteria),
+            "editfollower_version": __version__,
+            "bundled": dataset.name,
+        },
+    )
+    print(f"      {len(events)} events -> {files['events']}")
+    stage_done("extract")
+
+    print(f"[2/{stages}] label: discourtesy psi per event and metric")
+    summary = summarize(events, seed=seed)
+    labels = summary.labels.copy()
+    labels.insert(1, "split", assign_splits(events, seed))
+    labels.insert(2, "leader_type", [e.leader_type for e in events])
+    files["labels"] = out / "labels.csv"
+    atomic_write(files["labels"], lambda tmp: labels.to_csv(tmp, index=False), ".csv")
+    print(f"      -> {files['labels']}")
+    stage_done("label")
+
+    print(f"[3/{stages}] summary")
+    text = format_summary(summary, title=f"Bundled {dataset.name} data: {len(events)} events (split seed {seed})")
+    print(text)
+    files["summary"] = out / "summary.txt"
+    atomic_write(files["summary"], lambda tmp: tmp.write_text(text + "\n"), ".txt")
+    files["figure"] = plot_summary(summary, out / "summary.png", title=f"Bundled {dataset.name} car-following events")
+    stage_done("summary")
+    return events, files
+
+
 def run_pipeline(
     out: Path,
     seed: int = 0,
@@ -181,41 +225,7 @@ def run_pipeline(
         manifest.step(name, time.perf_counter() - clock)
         clock = time.perf_counter()
 
-    dataset = bundled("fhwa")
-    criteria = Criteria()
-    print(f"[1/{stages}] extract {dataset.name}: {dataset.description}")
-    events = load_events(dataset.source, dataset.path, criteria, progress=progress)
-    files = {"events": out / "events.parquet"}
-    write_events(
-        files["events"],
-        events,
-        {
-            "source": dataset.source,
-            "criteria": vars(criteria),
-            "editfollower_version": __version__,
-            "bundled": dataset.name,
-        },
-    )
-    print(f"      {len(events)} events -> {files['events']}")
-    stage_done("extract")
-
-    print(f"[2/{stages}] label: discourtesy psi per event and metric")
-    summary = summarize(events, seed=seed)
-    labels = summary.labels.copy()
-    labels.insert(1, "split", assign_splits(events, seed))
-    labels.insert(2, "leader_type", [e.leader_type for e in events])
-    files["labels"] = out / "labels.csv"
-    atomic_write(files["labels"], lambda tmp: labels.to_csv(tmp, index=False), ".csv")
-    print(f"      -> {files['labels']}")
-    stage_done("label")
-
-    print(f"[3/{stages}] summary")
-    text = format_summary(summary, title=f"Bundled {dataset.name} data: {len(events)} events (split seed {seed})")
-    print(text)
-    files["summary"] = out / "summary.txt"
-    atomic_write(files["summary"], lambda tmp: tmp.write_text(text + "\n"), ".txt")
-    files["figure"] = plot_summary(summary, out / "summary.png", title=f"Bundled {dataset.name} car-following events")
-    stage_done("summary")
+    events, files = _data_stages(out, seed, progress, stages, stage_done)
     if not train:
         print(f"\ndone in {time.perf_counter() - start:.1f} s; summary: {files['summary']}, figure: {files['figure']}")
         return files

@@ -466,6 +466,35 @@ def _record_epoch(
     return row, improved
 
 
+def _finish_epoch(
+    out: Path,
+    core: CarFollowingModel,
+    optimizer: torch.optim.Optimizer,
+    state: TrainState,
+    run: RunConfig,
+    meta: dict[str, Any],
+    means: tuple[dict[str, float], dict[str, float], dict[str, float], float],
+    how: tuple[int, bool, bool],
+) -> None:
+    """Refuse a diverged epoch, record it in ``state`` and (rank 0) write its files and progress line; ``means``:
+    :func:`_epoch_means`' answer, ``how``: (rank, whether the knob was checked, progress)."""
+    train_mean, val, knob, seconds = means
+    rank, check_knob, progress = how
+    epoch = state.epoch
+    shortfall = knob["knob_shortfall"] + knob["comfort_shortfall"] if check_knob else 0.0
+    if not (math.isfinite(train_mean["total"]) and math.isfinite(val["total"])):
+        raise EditFollowerError(
+            f"training diverged in epoch {epoch + 1} (training loss {train_mean['total']}, validation loss "
+            f"{val['total']}); {out / 'last.pt'} still holds epoch {state.epoch}. Lower --lr or the gradient clip"
+        )
+    row, improved = _record_epoch(state, train_mean, val, knob, shortfall, seconds)
+    if rank == 0:
+        extra = {"best_epoch": state.best_epoch, "val": val}
+        _save_epoch(out, core, optimizer, state, run, meta, extra, improved)
+        if progress:
+            tqdm.write(_epoch_line(run.model.display_name, row, val, knob if check_knob else None))
+
+
 def train(
     run: RunConfig,
     events: Sequence[Event],
@@ -481,12 +510,10 @@ def train(
         run: the architecture (``Edit_`` models need ``conditioned=True`` and a metric), the training settings
             and the windows.
         events: every event; the grouped split (``run.train.split_seed``) picks training and validation ones.
-        out: run directory (refused if it already holds a run, unless ``resume``); ``config.toml`` in it records
-            ``run``.
-        resume: continue from ``out/last.pt`` (refused if it was made with another config or other data; starts
-            afresh if no epoch had finished).
+        out: run directory (refused if it holds a run, unless ``resume``); its ``config.toml`` records ``run``.
+        resume: continue from ``out/last.pt`` (refused if made with another config or other data).
         progress: show a progress bar with the running losses (rank 0 only).
-        on_step: called as ``on_step(epoch, batch)`` (both 0-based) after every optimizer step; for tests and
+        on_step: called as ``on_step(epoch, batch)`` (0-based) after every optimizer step; for tests and
             monitoring, it must not touch torch's random state.
 
     Raises:
@@ -503,7 +530,7 @@ def train(
     normalization = Normalization.fit(train_windows, run.windows.courtesy_mode, run.windows.smooth)
     model = build_model(model_config, normalization).to(device)
     optimizer = torch.optim.Adam(model.parameter_groups(config.lr))
-    last_path, best_path = out / "last.pt", out / "model.pt"
+    best_path = out / "model.pt"
     meta = {"run_config": run.to_dict(), "fingerprint": fingerprint}
 
     state = _start_run(out, resume, meta, model, optimizer, config, (rank, world, device), sweep_windows)
@@ -532,21 +559,10 @@ def train(
         knob = dict.fromkeys(VALIDATION_KNOB_FIGURES, math.nan)
         if check_knob and rank == 0:  # every strided validation window at once; rank 0's figures decide for all
             knob = validation_knob(core, sweep_windows, config, state.comfort_reference, run.windows)
-        train_mean, val, knob, seconds = _epoch_means(
+        means = _epoch_means(
             sums, steps, val_sums, val_count, knob, time.perf_counter() - epoch_start, (rank, world, device)
         )
-        shortfall = knob["knob_shortfall"] + knob["comfort_shortfall"] if check_knob else 0.0
-        if not (math.isfinite(train_mean["total"]) and math.isfinite(val["total"])):
-            raise EditFollowerError(
-                f"training diverged in epoch {epoch + 1} (training loss {train_mean['total']}, validation loss "
-                f"{val['total']}); {last_path} still holds epoch {state.epoch}. Lower --lr or the gradient clip"
-            )
-        row, improved = _record_epoch(state, train_mean, val, knob, shortfall, seconds)
-        if rank == 0:
-            extra = {"best_epoch": state.best_epoch, "val": val}
-            _save_epoch(out, core, optimizer, state, run, meta, extra, improved)
-            if progress:
-                tqdm.write(_epoch_line(model_config.display_name, row, val, knob if check_knob else None))
+        _finish_epoch(out, core, optimizer, state, run, meta, means, (rank, check_knob, progress))
     if world > 1:
         dist.barrier()  # when train() returns on any rank, rank 0's files are complete
     return TrainResult(

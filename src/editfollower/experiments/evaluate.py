@@ -119,6 +119,53 @@ def evaluation_windows(checkpoint: Checkpoint, events: Sequence[Event], split: s
     return chosen, windows
 
 
+def _requested_rows(
+    ckpt: Checkpoint,
+    windows: WindowBatch,
+    rollout_for: Any,
+    anchor: str,
+    factors: Sequence[float],
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any] | None, dict[str, Any]]:
+    """The rows of an Edit_ checkpoint asked for other psi than the recorded: the training median, the psi of each
+    history, the anchor (factor 1 of a history-anchored model; None otherwise), and the controllability sweep;
+    ``rollout_for(psi)`` rolls the windows out at ``psi`` (N,)."""
+    model, metric, normalization = ckpt.model, ckpt.config.metric, ckpt.normalization
+    mode, smooth = ckpt.run_config.windows.courtesy_mode, ckpt.run_config.windows.smooth
+    recorded_psi = windows.psi[metric]
+
+    def requested_row(psi: torch.Tensor) -> dict[str, Any]:
+        """The figures of the rollouts asked for ``psi`` (N,), scored against the recorded psi."""
+        return {
+            "psi_mean": float(psi.double().mean()),
+            "request_correlation": pearson(psi.double().numpy(), recorded_psi.double().numpy()),
+            **accuracy_and_safety(rollout_for(psi), windows, recorded_psi, metric, mode, smooth),
+        }
+
+    psi_anchor = None
+    median = float(normalization.psi_median[metric])
+    r = rollout_for(torch.full_like(recorded_psi, median))
+    psi_median = {"psi": median, **accuracy_and_safety(r, windows, recorded_psi, metric, mode, smooth)}
+    raw = history_psi(windows.history, windows.dt, metric, mode=mode, smooth=smooth)
+    psi_history = requested_row(torch.where(torch.isnan(raw), median, raw).to(recorded_psi.dtype))
+    base = request_anchor(model, windows, anchor, mode, smooth)
+    if anchor == "history":
+        psi_anchor = {
+            "calibrated": normalization.psi_calibration is not None,
+            "calibration": dataclasses.asdict(normalization.calibration(metric)),
+            **requested_row(base),
+        }
+    s = sweep(model, windows, base, metric, factors=factors, mode=mode, smooth=smooth)
+    controllability = {
+        "base": anchor,
+        **s.summary(),
+        "factors": [float(f) for f in s.factors],
+        "behaved_psi_mean": [float(x) for x in np.nanmean(s.behaved, axis=0)],
+        "requested_psi_mean": [float(x) for x in np.nanmean(s.requested, axis=0)],
+        "time_gap_mean_s": [float(x) for x in np.nanmean(s.time_gap_mean, axis=0)],
+    }
+    return psi_median, psi_history, psi_anchor, controllability
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path | Checkpoint,
     events: Sequence[Event],
@@ -161,40 +208,12 @@ def evaluate_checkpoint(
         recorded["courtesy_mse"] = recorded["courtesy_correlation"] = None
     courtesy = {m: _courtesy_pair(behaved(main, windows, m, mode, smooth), windows.psi[m]) for m in METRICS}
 
-    def requested_row(psi: torch.Tensor) -> dict[str, Any]:
-        """The figures of the rollouts asked for ``psi`` (N,), scored against the recorded psi."""
-        return {
-            "psi_mean": float(psi.double().mean()),
-            "request_correlation": pearson(psi.double().numpy(), recorded_psi.double().numpy()),
-            **accuracy_and_safety(rollout_for(psi), windows, recorded_psi, metric, mode, smooth),
-        }
-
     anchor = run_config.train.anchor
     psi_median = psi_history = psi_anchor = controllability = None
     if metric:
-        normalization = ckpt.normalization
-        median = float(normalization.psi_median[metric])
-        r = rollout_for(torch.full_like(recorded_psi, median))
-        psi_median = {"psi": median, **accuracy_and_safety(r, windows, recorded_psi, metric, mode, smooth)}
-        raw = history_psi(windows.history, windows.dt, metric, mode=mode, smooth=smooth)
-        psi_history = requested_row(torch.where(torch.isnan(raw), median, raw).to(recorded_psi.dtype))
-        base = request_anchor(model, windows, anchor, mode, smooth)
-        if anchor == "history":
-            psi_anchor = {
-                "calibrated": normalization.psi_calibration is not None,
-                "calibration": dataclasses.asdict(normalization.calibration(metric)),
-                **requested_row(base),
-            }
-        s = sweep(model, windows, base, metric, factors=factors, mode=mode, smooth=smooth)
-        controllability = {
-            "base": anchor,
-            **s.summary(),
-            "factors": [float(f) for f in s.factors],
-            "behaved_psi_mean": [float(x) for x in np.nanmean(s.behaved, axis=0)],
-            "requested_psi_mean": [float(x) for x in np.nanmean(s.requested, axis=0)],
-            "time_gap_mean_s": [float(x) for x in np.nanmean(s.time_gap_mean, axis=0)],
-        }
-
+        psi_median, psi_history, psi_anchor, controllability = _requested_rows(
+            ckpt, windows, rollout_for, anchor, factors
+        )
     events_fingerprint = dataset_fingerprint(events)
     return {
         "model": config.display_name,
