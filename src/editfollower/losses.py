@@ -195,10 +195,8 @@ def batch_loss(
         anchor: ``history`` (leak-free, the default) or ``recorded`` (the paper's recipe); see :data:`ANCHORS`.
         comfort_weight: weight of :func:`jerk_excess`, the comfort of the knob's other settings (0: off; it is
             part of ``total``, not a logged term of its own).
-        jerk_weight: weight of the mean square jerk [m^2/s^6] of every rollout of the batch, the factor-1 one
-            and the extras alike, a baseline's one rollout too (0: off; part of ``total``). It keeps the knob's
-            settings and "this driver" smooth in absolute terms, where :func:`jerk_excess` only compares the
-            settings with factor 1.
+        jerk_weight: weight of the mean square jerk [m^2/s^6] of every rollout of the batch, a baseline's too (0:
+            off; part of ``total``): smooth in absolute terms, where :func:`jerk_excess` compares with factor 1.
         knob_safety_weight: weight of :func:`knob_safety` of the extra requests' rollouts (0: off; part of
             ``total``): their safety per window, with late braking, on top of the mean safety penalty.
     """

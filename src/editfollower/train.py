@@ -517,8 +517,7 @@ def train(
             monitoring, it must not touch torch's random state.
 
     Raises:
-        EditFollowerError: a missing CUDA device, a run directory in use, a resume that does not match, or a
-        loss that became NaN or infinite.
+        EditFollowerError: a missing CUDA device, a run directory in use, a resume that does not match, a NaN loss.
     """
     model_config, config = run.model, run.train
     out = Path(out)
