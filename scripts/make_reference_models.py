@@ -22,7 +22,7 @@ from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evalu
 from editfollower.reference import INDEX, MODELS_DIR
 
 #: name -> (what it is, the `editfollower train` arguments after the event store): the main job's settings
-#: (pipeline.MAIN_JOB_MODEL_OPTIONS, MAIN_JOB_TRAIN_OPTIONS), split seed 0
+#: (configs/main.toml; no benchmark preset fits these per-event ACC-model runs), split seed 0
 MODELS: dict[str, tuple[str, list[str]]] = {
     "edit_lstm_idm_headway": (
         "Edit_LSTM_IDM (headway, one IDM parameter set per event, the ACC model: IDM with the constant-acceleration"

@@ -26,7 +26,7 @@ BUDGET_FRACTION = 0.9
 #: of one thread on a 2-core machine (the pipeline's setting): the prior by which the budget is shared out.
 EPOCH_SECONDS: dict[tuple[str, bool], float] = {
     ("idm", False): 0.8,
-    ("idm", True): 1.0,  # Edit_IDM: about 1.2x IDM, measured side by side
+    ("idm", True): 1.0,  # Edit_IDM: measured side by side with IDM
     ("lstm", False): 1.6,
     ("lstm", True): 5.7,
     ("lstm_idm", False): 1.6,
