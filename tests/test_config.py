@@ -171,7 +171,8 @@ def test_config_file_then_set_then_flags(tmp_path):
         ("[train]\nepochs = true\n", "epochs (--epochs) must be int"),
         ("[optim]\nlr = 1\n", "unknown section 'optim'"),
         ("[train\nlr = 1\n", "not valid TOML"),
-        ("[model]\nname = 'lstm'\n", "unknown setting model.name"),
+        ("[model]\nname = 'lstm'\n", "it names the model lstm baseline; give it as --model and --courtesy"),
+        ("[model]\nmetric = 'speed'\nconditioned = true\n", "it names the model None speed"),
     ],
 )
 def test_a_bad_config_file_is_one_clear_error(tmp_path, text, message):
@@ -298,3 +299,13 @@ def test_the_main_job_is_a_preset():
     }
     args = build_parser().parse_args(["pipeline"])
     assert (args.seeds, args.budget_minutes) == (3, 11.0)
+
+
+def test_a_runs_config_toml_reads_back_through_config(tmp_path):
+    from editfollower.run_dir import write_run_config
+
+    run = resolve("lstm_idm", "headway", {"train": {"epochs": 3, "max_windows": 7}}).run
+    write_run_config(tmp_path / "config.toml", run)
+    args = build_parser().parse_args([*TRAIN, "--config", str(tmp_path / "config.toml")])
+    again = resolve("lstm_idm", "headway", settings_from_args(args), preset=False).run
+    assert again == run  # every field, the preset's included, as the run resolved it

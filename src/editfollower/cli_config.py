@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from editfollower.config import SECTIONS, ConfigError, flag_name
-from editfollower.presets import Settings, check_settings, merge, read_toml
+from editfollower.presets import FIXED, Settings, check_settings, merge, read_toml
 
 #: The field types a setting may have (the annotations of the config dataclasses) -> how a string reads as one.
 _NONE = ("none", "null", "")
@@ -138,7 +138,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     before it)."""
     layers: list[Settings] = []
     if getattr(args, "config", None):
-        layers.append(check_settings(read_toml(args.config), args.config))
+        layers.append(check_settings(_config_file(args), args.config))
     layers.append(parse_sets(getattr(args, "set_pairs", [])))
     flags: Settings = {}
     for dest, value in vars(args).items():
@@ -147,3 +147,18 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
             flags.setdefault(section, {})[name] = value
     layers.append(flags)
     return merge(*layers)
+
+
+def _config_file(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``--config`` file's tables; the model it names (a run's ``config.toml`` does) must be the one that
+    ``--model`` and ``--courtesy`` say, and is left to them."""
+    data = read_toml(args.config)
+    model = dict(data.get("model", {}))
+    named = {k: model.pop(k) for k in FIXED["model"] if k in model}
+    if named:
+        metric = named.get("metric") if named.get("conditioned", named.get("metric") is not None) else None
+        asked = (getattr(args, "model", None), getattr(args, "courtesy", "none").lower())
+        if asked[0] is None or (named.get("name", asked[0]), metric or "none") != asked:
+            shown = f"{named.get('name')} {metric or 'baseline'}"
+            raise ConfigError(f"{args.config}: it names the model {shown}; give it as --model and --courtesy")
+    return {**data, "model": model} if "model" in data else data
