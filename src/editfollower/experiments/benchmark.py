@@ -4,8 +4,9 @@ write the tables.
 
 Run directory layout (everything needed to rebuild the tables stays in it)::
 
-    OUT/runs/seed<k>/<run>/run.json          model and training config of the run (written before training)
-                           model.pt, last.pt, log.csv     the training run (editfollower.train)
+    OUT/runs/seed<k>/<run>/run.json          the run's resolved configuration: its preset, the explicit settings
+                                              that overrode it, its RunConfig (written before training)
+                           model.pt, last.pt, log.csv, config.toml     the training run (editfollower.train)
                            train_result.json  written when training finished
                            evaluation.json    the evaluation (editfollower.experiments.evaluate), with timings
     OUT/results.json, results.csv             one flat record per run and seed, with the settings and the time
@@ -29,14 +30,14 @@ Choices:
   it overshoots by up to one), is its TrainConfig ``budget_minutes``; what early stopping leaves over goes to
   the runs after it. The rest of the budget covers window preparation and evaluation.
 - Resumable: a run whose ``model.pt`` and ``evaluation.json`` exist is skipped; a run with ``train_result.json``
-  is only evaluated; a run killed mid-training resumes from ``last.pt`` with the config saved in its
+  is only evaluated; a run killed mid-training resumes from ``last.pt`` with the configuration saved in its
   ``run.json`` (so changing settings between invocations changes only runs not yet started). A directory that
   holds results of other data is refused. A run being trained is claimed (its ``claim.json``,
   :mod:`~editfollower.experiments.claims`), so that a second invocation into the same ``out`` waits for it
   instead of training it at the same time; the claim of a process that is gone is taken over.
 - Warm start (``warm_start=True``): each ``Edit_`` run starts from the kept checkpoint of its same-seed baseline
   (:func:`~editfollower.warm_start.warm_start`), which the plan trains first; the path goes into the run's
-  TrainConfig. Under shards, an ``Edit_`` run whose baseline another shard trains waits for it (the plan's order
+  configuration. Under shards, an ``Edit_`` run whose baseline another shard trains waits for it (the plan's order
   makes every wait one on an earlier run, so shards never wait on each other in a circle).
 - Presets (:mod:`editfollower.presets`, ``configs/benchmark/*.toml``): each leak-free ``Edit_`` run built as its
   cell's preset was measured on trains with it (a warm start included), under the invocation's explicit
