@@ -113,7 +113,7 @@ class Setup:
         runs: runs in the plan (every shard's). seeds: K. events: events given. fingerprint: their
         :func:`~editfollower.checkpoint.dataset_fingerprint`. models, metrics: as asked. budget_minutes: wall
         time [min] (None: no limit). shared_config: the settings every run shares (a job's under the explicit
-        ones, nested by section). model_options: unused, kept empty (the model settings are in shared_config).
+        ones, nested by section: model, train and windows).
         warm_start: Edit_ runs start from their same-seed baseline. configs: every run's resolved configuration,
         one line per (architecture, metric): ``"Edit_LSTM (headway): preset ..., train.lr=0.003, ..."``.
     """
@@ -126,7 +126,6 @@ class Setup:
     metrics: tuple[str, ...]
     budget_minutes: float | None
     shared_config: dict[str, Any]
-    model_options: dict[str, Any]
     warm_start: bool = False
     configs: tuple[str, ...] = ()
 
@@ -475,7 +474,7 @@ def run_benchmark(
     resolve_one = lambda spec: resolve_spec(spec, out, settings, shared, presets, warm_start)  # noqa: E731
     epochs = resolve_one(RunSpec(runs[0].name, None, 0)).run.train.epochs
     lines = _config_lines([r.name for r in runs if r.seed == first_seed and r.metric is None], metrics, resolve_one)
-    asked = (tuple(models), tuple(metrics), budget_minutes, merge(shared, settings), {}, warm_start, lines)
+    asked = (tuple(models), tuple(metrics), budget_minutes, merge(shared, settings), warm_start, lines)
     setup = Setup(len(runs), seeds, len(events), fingerprint, *asked)
     trained = skipped = evaluated = 0
     pending = [spec for spec in mine if not _finished(out / "runs" / spec.run_id)]
