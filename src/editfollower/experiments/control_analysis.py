@@ -43,7 +43,7 @@ from editfollower.checkpoint import Checkpoint, load_checkpoint
 from editfollower.definitions import MIN_SPEED_FOR_TIME_GAP, time_gap
 from editfollower.errors import DataError, EditFollowerError
 from editfollower.experiments.control_summary import SUMMARY_COLUMNS
-from editfollower.experiments.evaluate import evaluation_windows, training_anchor
+from editfollower.experiments.evaluate import evaluation_windows
 from editfollower.metrics import FACTORS, Sweep, behaved, run, sweep
 from editfollower.physics import Rollout, idm_equilibrium_gap
 from editfollower.types import Event
@@ -347,12 +347,12 @@ def analyse_checkpoint(
 ) -> ModelControllability:
     """Sweep, case events and sine-wave case of one ``Edit_`` checkpoint (see the module docstring)."""
     factors = check_factors(factors)
-    tc = checkpoint.train_config
-    mode, smooth = tc.get("courtesy_mode", "magnitude"), int(tc.get("smooth", 1))
+    stored = checkpoint.run_config
+    mode, smooth = stored.windows.courtesy_mode, stored.windows.smooth
     metric = checkpoint.config.metric
     chosen, windows = evaluation_windows(checkpoint, events, split)
     torch.manual_seed(0)  # nothing should draw at evaluation; a stray dropout cannot vary the numbers
-    base = request_anchor(checkpoint.model, windows, training_anchor(tc), mode, smooth)  # as the model was trained
+    base = request_anchor(checkpoint.model, windows, stored.train.anchor, mode, smooth)  # as the model was trained
     s = sweep(checkpoint.model, windows, base, metric, factors=factors, mode=mode, smooth=smooth)
     event_ids = tuple(chosen[int(i)].event_id for i in windows.event_index)
 
@@ -400,7 +400,7 @@ def analyse_checkpoint(
         name=checkpoint.config.name,
         metric=metric,
         split=split,
-        split_seed=int(tc.get("split_seed", 0)),
+        split_seed=stored.train.split_seed,
         event_ids=event_ids,
         same_data=same,
         summary=summary,

@@ -52,7 +52,7 @@ from editfollower.metrics import FACTORS, accuracy_and_safety, behaved, courtesy
 from editfollower.names import CONTROL_FIGURES, FIGURES
 from editfollower.stats import pearson
 from editfollower.types import Event
-from editfollower.windows import HISTORY_S, HORIZON_S, HZ, WindowBatch, make_windows
+from editfollower.windows import WindowBatch, make_windows
 
 EVAL_SPLITS: tuple[str, ...] = (*SPLITS, "all")
 
@@ -71,33 +71,74 @@ def _courtesy_pair(behaved_psi: torch.Tensor, recorded: torch.Tensor) -> dict[st
     }
 
 
-def training_anchor(train_config: dict) -> str:
-    """The psi anchor a checkpoint was trained with (``history`` or ``recorded``): the base its knob is swept
-    around; a config from before the anchor existed trained on the recording."""
-    return str(train_config.get("anchor", "recorded"))
-
-
 def evaluation_windows(checkpoint: Checkpoint, events: Sequence[Event], split: str) -> tuple[list[Event], WindowBatch]:
     """The events of ``split`` (the checkpoint's split seed) and their evaluation windows: each event's first
     history + horizon, with the checkpoint's window settings (what every evaluation and sweep runs on)."""
-    tc = checkpoint.train_config
-    seed = int(tc.get("split_seed", 0))
+    stored = checkpoint.run_config
+    seed = stored.train.split_seed
     chosen = select_split(events, split, seed)
     if not chosen:
         raise DataError(f"the {split} split (seed {seed}) of these {len(events)} events is empty")
     try:
         windows = make_windows(
             chosen,
-            hz=tc.get("hz", HZ),
-            history_s=tc.get("history_s", HISTORY_S),
-            horizon_s=tc.get("horizon_s", HORIZON_S),
+            hz=stored.windows.hz,
+            history_s=stored.windows.history_s,
+            horizon_s=stored.windows.horizon_s,
             stride_s=None,
-            mode=tc.get("courtesy_mode", "magnitude"),
-            smooth=int(tc.get("smooth", 1)),
+            mode=stored.windows.courtesy_mode,
+            smooth=stored.windows.smooth,
         )
     except ValueError as error:
         raise DataError(f"no evaluation window in the {split} split: {error}") from None
     return chosen, windows
+
+
+def _requested_rows(
+    ckpt: Checkpoint,
+    windows: WindowBatch,
+    rollout_for: Any,
+    anchor: str,
+    factors: Sequence[float],
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any] | None, dict[str, Any]]:
+    """The rows of an Edit_ checkpoint asked for other psi than the recorded: the training median, the psi of each
+    history, the anchor (factor 1 of a history-anchored model; None otherwise), and the controllability sweep;
+    ``rollout_for(psi)`` rolls the windows out at ``psi`` (N,)."""
+    model, metric, normalization = ckpt.model, ckpt.config.metric, ckpt.normalization
+    mode, smooth = ckpt.run_config.windows.courtesy_mode, ckpt.run_config.windows.smooth
+    recorded_psi = windows.psi[metric]
+
+    def requested_row(psi: torch.Tensor) -> dict[str, Any]:
+        """The figures of the rollouts asked for ``psi`` (N,), scored against the recorded psi."""
+        return {
+            "psi_mean": float(psi.double().mean()),
+            "request_correlation": pearson(psi.double().numpy(), recorded_psi.double().numpy()),
+            **accuracy_and_safety(rollout_for(psi), windows, recorded_psi, metric, mode, smooth),
+        }
+
+    psi_anchor = None
+    median = float(normalization.psi_median[metric])
+    r = rollout_for(torch.full_like(recorded_psi, median))
+    psi_median = {"psi": median, **accuracy_and_safety(r, windows, recorded_psi, metric, mode, smooth)}
+    raw = history_psi(windows.history, windows.dt, metric, mode=mode, smooth=smooth)
+    psi_history = requested_row(torch.where(torch.isnan(raw), median, raw).to(recorded_psi.dtype))
+    base = request_anchor(model, windows, anchor, mode, smooth)
+    if anchor == "history":
+        psi_anchor = {
+            "calibrated": normalization.psi_calibration is not None,
+            "calibration": dataclasses.asdict(normalization.calibration(metric)),
+            **requested_row(base),
+        }
+    s = sweep(model, windows, base, metric, factors=factors, mode=mode, smooth=smooth)
+    controllability = {
+        "base": anchor,
+        **s.summary(),
+        "factors": [float(f) for f in s.factors],
+        "behaved_psi_mean": [float(x) for x in np.nanmean(s.behaved, axis=0)],
+        "requested_psi_mean": [float(x) for x in np.nanmean(s.requested, axis=0)],
+        "time_gap_mean_s": [float(x) for x in np.nanmean(s.time_gap_mean, axis=0)],
+    }
+    return psi_median, psi_history, psi_anchor, controllability
 
 
 def evaluate_checkpoint(
@@ -122,9 +163,9 @@ def evaluate_checkpoint(
         A JSON-friendly dict (floats may be NaN; :func:`write_json` turns them into ``null``).
     """
     ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
-    tc = ckpt.train_config
-    split_seed = int(tc.get("split_seed", 0))
-    mode, smooth = tc.get("courtesy_mode", "magnitude"), int(tc.get("smooth", 1))
+    run_config = ckpt.run_config
+    split_seed = run_config.train.split_seed
+    mode, smooth = run_config.windows.courtesy_mode, run_config.windows.smooth
     chosen, windows = evaluation_windows(ckpt, events, split)
     model, config = ckpt.model, ckpt.config
     metric = config.metric if config.conditioned else None
@@ -142,40 +183,12 @@ def evaluate_checkpoint(
         recorded["courtesy_mse"] = recorded["courtesy_correlation"] = None
     courtesy = {m: _courtesy_pair(behaved(main, windows, m, mode, smooth), windows.psi[m]) for m in METRICS}
 
-    def requested_row(psi: torch.Tensor) -> dict[str, Any]:
-        """The figures of the rollouts asked for ``psi`` (N,), scored against the recorded psi."""
-        return {
-            "psi_mean": float(psi.double().mean()),
-            "request_correlation": pearson(psi.double().numpy(), recorded_psi.double().numpy()),
-            **accuracy_and_safety(rollout_for(psi), windows, recorded_psi, metric, mode, smooth),
-        }
-
-    anchor = training_anchor(tc)
+    anchor = run_config.train.anchor
     psi_median = psi_history = psi_anchor = controllability = None
     if metric:
-        normalization = ckpt.normalization
-        median = float(normalization.psi_median[metric])
-        r = rollout_for(torch.full_like(recorded_psi, median))
-        psi_median = {"psi": median, **accuracy_and_safety(r, windows, recorded_psi, metric, mode, smooth)}
-        raw = history_psi(windows.history, windows.dt, metric, mode=mode, smooth=smooth)
-        psi_history = requested_row(torch.where(torch.isnan(raw), median, raw).to(recorded_psi.dtype))
-        base = request_anchor(model, windows, anchor, mode, smooth)
-        if anchor == "history":
-            psi_anchor = {
-                "calibrated": normalization.psi_calibration is not None,
-                "calibration": dataclasses.asdict(normalization.calibration(metric)),
-                **requested_row(base),
-            }
-        s = sweep(model, windows, base, metric, factors=factors, mode=mode, smooth=smooth)
-        controllability = {
-            "base": anchor,
-            **s.summary(),
-            "factors": [float(f) for f in s.factors],
-            "behaved_psi_mean": [float(x) for x in np.nanmean(s.behaved, axis=0)],
-            "requested_psi_mean": [float(x) for x in np.nanmean(s.requested, axis=0)],
-            "time_gap_mean_s": [float(x) for x in np.nanmean(s.time_gap_mean, axis=0)],
-        }
-
+        psi_median, psi_history, psi_anchor, controllability = _requested_rows(
+            ckpt, windows, rollout_for, anchor, factors
+        )
     events_fingerprint = dataset_fingerprint(events)
     return {
         "model": config.display_name,
@@ -186,7 +199,8 @@ def evaluate_checkpoint(
         "checkpoint": str(ckpt.path),
         "package_version": ckpt.version,
         "best_epoch": ckpt.extra.get("best_epoch"),
-        "train_config": dict(tc),
+        "train_config": run_config.train.to_dict(),
+        "windows": run_config.windows.to_dict(),
         "anchor": anchor if metric else None,
         "split": split,
         "split_seed": split_seed,
