@@ -111,3 +111,17 @@ def test_no_import_runs_back_up_the_layers(module: str, forbidden: str) -> None:
     code = f"import sys, {module}; print({forbidden!r} in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_the_benchmark_and_the_verdict_name_runs_alike() -> None:
+    """A record without its run id is found where the benchmark wrote it, under the benchmark's label."""
+    from editfollower.experiments.plan import RunSpec
+    from editfollower.experiments.verdict import _Model, _run_id
+
+    for name, metric, seed in [("lstm_idm", "headway", 2), ("idm", None, 0), ("transformer", "jerk", 4)]:
+        spec = RunSpec(name, metric, seed)
+        record = {"name": name, "conditioned": metric is not None, "metric": metric, "seed": seed}
+        assert _run_id(record) == spec.run_id
+        assert _Model(name, metric, ()).label == spec.label
+    assert RunSpec("lstm_idm", "headway", 2).run_id == "seed2/edit_lstm_idm_headway"
+    assert RunSpec("lstm_idm", "headway", 2).label == "Edit_LSTM_IDM (headway)"

@@ -44,3 +44,15 @@ CONTROL_FIGURES: dict[str, str] = {
     "sweep_rms_jerk_max": "Max RMS jerk over the sweep [m/s^3]",
     "sweep_collision_rate_max": "Max collision rate over the sweep",
 }
+
+
+def run_label(name: str, metric: str | None) -> str:
+    """A benchmark run's label: ``LSTM_IDM`` for a baseline (``metric`` None), ``Edit_LSTM_IDM (headway)``."""
+    label = display_name(name, metric is not None)
+    return label if metric is None else f"{label} ({metric})"
+
+
+def run_id(name: str, metric: str | None, seed: int) -> str:
+    """A benchmark run's directory under ``OUT/runs``: ``seed0/lstm`` or ``seed0/edit_lstm_headway``."""
+    leaf = name if metric is None else f"edit_{name}_{metric}"
+    return f"seed{seed}/{leaf}"

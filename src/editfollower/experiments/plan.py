@@ -14,8 +14,8 @@ import numpy as np
 from editfollower.config import METRICS, load_run_config
 from editfollower.errors import EditFollowerError
 from editfollower.models import MODELS
+from editfollower.names import ARCHITECTURES, run_id, run_label
 from editfollower.run_dir import read_log
-from editfollower.tables import ARCHITECTURES
 
 #: Architectures of the benchmark, in table order.
 MODEL_NAMES: tuple[str, ...] = tuple(ARCHITECTURES)
@@ -52,14 +52,12 @@ class RunSpec:
     @property
     def run_id(self) -> str:
         """``seed0/lstm`` or ``seed0/edit_lstm_headway``: the run's directory under ``OUT/runs``."""
-        leaf = self.name if self.metric is None else f"edit_{self.name}_{self.metric}"
-        return f"seed{self.seed}/{leaf}"
+        return run_id(self.name, self.metric, self.seed)
 
     @property
     def label(self) -> str:
         """``Edit_LSTM_IDM (headway)`` or ``LSTM_IDM``."""
-        base = ARCHITECTURES.get(self.name, self.name)
-        return f"Edit_{base} ({self.metric})" if self.metric else base
+        return run_label(self.name, self.metric)
 
 
 def check_names(models: Sequence[str], metrics: Sequence[str]) -> None:

@@ -27,7 +27,7 @@ from editfollower.knob import (
     knob_misses,
     seed_means,
 )
-from editfollower.names import ARCHITECTURES, display_name
+from editfollower.names import ARCHITECTURES, display_name, run_id, run_label
 from editfollower.table_format import Cell, format_number
 from editfollower.tables import METRIC_BLOCKS
 
@@ -51,8 +51,7 @@ class _Model:
     @property
     def label(self) -> str:
         """``LSTM`` or ``Edit_LSTM (headway)``."""
-        name = display_name(self.name, self.metric is not None)
-        return name if self.metric is None else f"{name} ({self.metric})"
+        return run_label(self.name, self.metric)
 
     def cell(self, key: str) -> Cell:
         """Mean and sd over seeds of ``key`` (None and NaN left out)."""
@@ -122,8 +121,7 @@ def _run_id(run: Mapping[str, Any]) -> str:
     """The run's directory under ``benchmark/runs`` (as the benchmark names it where a record lacks it)."""
     if run.get("run_id"):
         return str(run["run_id"])
-    leaf = run["name"] if not run["conditioned"] else f"edit_{run['name']}_{run['metric']}"
-    return f"seed{run['seed']}/{leaf}"
+    return run_id(run["name"], run["metric"] if run["conditioned"] else None, run["seed"])
 
 
 def verdict(records: Sequence[Mapping[str, Any]], run_dir: Path | None = None) -> list[tuple[str, list[str]]]:
