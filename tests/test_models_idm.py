@@ -78,8 +78,8 @@ def test_relative_edit_idm_is_the_fitted_idm_at_the_observed_style_and_moves_eve
         observed = edit.observed_psi(windows.history)
         assert observed.shape == (len(windows),) and bool((observed > 0).all())
         assert bool((observed.max() > 1.2 * observed.min()).item())  # the drivers differ
-        own = edit.begin(windows.history, observed)
-        twice = edit.begin(windows.history, 2.0 * observed)
+        own = edit.begin(windows.history, observed).idm_params
+        twice = edit.begin(windows.history, 2.0 * observed).idm_params
     fitted = edit.params(torch.ones(1), torch.ones(1)).as_dict()  # the request equals the observed style
     for name in IDM_BOUNDS:
         assert torch.allclose(own.as_dict()[name], fitted[name].expand(len(windows)), rtol=1e-6), name
@@ -94,7 +94,7 @@ def test_absolute_edit_idm_and_older_configs(population, normalization, tmp_path
     with torch.no_grad():
         absolute.slope[1] = -1.0
         median = normalization.psi_median["headway"]
-        a = absolute.begin(windows.history, torch.full((len(windows),), median))
+        a = absolute.begin(windows.history, torch.full((len(windows),), median)).idm_params
     assert torch.allclose(a.T, a.T[0].expand_as(a.T))  # one absolute request: one parameter set, whatever the history
     assert absolute.observed_psi(windows.history) is None
     with pytest.raises(ValueError, match="request must be one of relative, absolute"):
@@ -108,7 +108,7 @@ def test_absolute_edit_idm_and_older_configs(population, normalization, tmp_path
     del payload["model_config"]["request"]
     loaded = load_checkpoint(save_checkpoint(tmp_path / "old.pt", payload)).model
     with torch.no_grad():
-        b = loaded.begin(windows.history, torch.full((len(windows),), median))
+        b = loaded.begin(windows.history, torch.full((len(windows),), median)).idm_params
     assert loaded.config.request == "absolute" and torch.equal(a.T, b.T)
 
 

@@ -4,12 +4,19 @@
 
 - ``follower.onnx``, the **step** graph: ``observation`` (B, 4) raw ``[gap m, v_leader m/s, v_follower m/s,
   dv m/s]`` (:class:`~editfollower.types.Feature`), the recurrent state tensors, and ``psi`` (B,) raw for an
-  ``Edit_`` model whose step reads it -> ``acceleration`` (B,) [m/s^2], bounded by
-  :data:`~editfollower.physics.ACCEL_LIMIT` as :func:`~editfollower.physics.rollout` applies it, and the next
-  state (``next_<name>`` for every state input ``<name>``);
+  absolute ``Edit_`` model whose step reads it -> ``acceleration`` (B,) [m/s^2], the model's own command
+  (within :data:`~editfollower.physics.ACCEL_LIMIT`), and the next state (``next_<name>`` for every state
+  input ``<name>``);
 - ``follower.begin.onnx``, the **begin** graph: ``history`` (B, H, 4) raw, oldest row first (the last row is the
-  state at the first step; H is dynamic, the training H is in the metadata) and ``psi`` (B,) for an ``Edit_``
-  model -> the initial state, named as the step graph's state inputs.
+  state at the first step; H is dynamic, except for the transformer, whose begin takes exactly the training H:
+  the metadata's ``history_steps``) and ``psi`` (B,) for an ``Edit_`` model -> the initial state, named as the
+  step graph's state inputs.
+
+Both graphs are the model's own ``begin`` and ``step``, traced: thin wrappers flatten the model's typed state
+(:class:`~editfollower.models.lstm.LSTMState`, :class:`~editfollower.models.lstm_idm.LSTMIDMState`,
+:class:`~editfollower.models.idm.IDMState`, :class:`~editfollower.models.transformer.TransformerState`) to
+tensors by its field order (:class:`_Layout`); a relative model's state ends with ``psi_input``, the psi its
+network reads (only begin sees the history it is relative to).
 
 Two files, not one: an ONNX file holds one graph, and an embedded caller runs ``begin`` once per (re)start and
 ``step`` at every control period. Both are written atomically after both have been built and checked against
@@ -26,10 +33,11 @@ torch in onnxruntime. The state, per model:
 ``lstm_idm`` per event        ``idm_params`` (B, 6): ``[v0 m/s, T s, a m/s^2, b m/s^2, delta, s0 m]``, chosen
                               once by ``begin`` (psi acts there only: the step has no psi input).
 ``idm``                       ``idm_params`` (B, 6): the six fitted global parameters (``history`` only sets B).
-``transformer``               ``step`` (B,) int64, tokens decoded so far, then per decoder layer ``i``:
-                              ``key_i``, ``value_i`` (B, heads, max_steps, width / heads), a cache with a fixed
-                              capacity, and ``memory_key_i``, ``memory_value_i`` (B, heads, H, width / heads);
-                              with a knob branch then ``knob_h``, ``knob_c``, ``knob_event`` as for ``lstm``.
+``transformer``               ``position`` (B,) int64, the next token's position (H + tokens decoded since begin),
+                              then per decoder layer ``i``: ``key_i``, ``value_i`` (B, heads, max_steps,
+                              width / heads), a cache with a fixed capacity, and ``memory_key_i``,
+                              ``memory_value_i`` (B, heads, H, width / heads); with a knob branch then
+                              ``knob_h``, ``knob_c``, ``knob_event`` as for ``lstm``.
 ============================  ================================================================================
 
 Transformer (the choice where the task left room): torch's KV cache grows by one token per step; the ONNX state
@@ -50,8 +58,10 @@ otherwise), ``accel_limit``, ``observation_features``, ``state``, ``inputs``, ``
 Exporter: the TorchScript-based ``torch.onnx.export(..., dynamo=False)``: it needs only ``onnx`` (the
 torch.export-based exporter, the default since torch 2.9, needs ``onnxscript`` as well).
 
-Every step graph runs the model's own ``step``; the transformer's with :class:`SlotCache` (the fixed-capacity
-cache as graph state) in place of the growing :class:`~editfollower.models.transformer.KVCache`.
+The transformer's graphs run with :class:`~editfollower.models.transformer.SlotCache` (the fixed-capacity cache,
+graph state) in place of the growing :class:`~editfollower.models.transformer.KVCache`, and its encoder with
+nn.TransformerEncoderLayer's plain ops (its fused inference kernel has no ONNX form); the sequence length of
+traced nn.MultiheadAttention is frozen, hence the begin graph's fixed H.
 
 Run an exported Edit_LSTM step by step (the inputs of other models: the ``inputs`` metadata; a relative model's
 step reads psi from its state, so psi goes only to the graphs whose ``step_inputs``/``begin_inputs`` list it)::
@@ -73,21 +83,20 @@ step reads psi from its state, so psi goes only to the graphs whose ``step_input
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import importlib
 import inspect
 import io
 import json
-import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from editfollower import __version__
@@ -95,15 +104,12 @@ from editfollower.checkpoint import Checkpoint, load_checkpoint
 from editfollower.errors import EditFollowerError, MissingDependencyError
 from editfollower.files import atomic_write
 from editfollower.models import CarFollowingModel
-from editfollower.models.idm import IDMFollower
-from editfollower.models.lstm import LSTMFollower, encode
-from editfollower.models.lstm_idm import LSTMIDMFollower
-from editfollower.models.transformer import MAX_POSITIONS, TransformerFollower
+from editfollower.models.transformer import MAX_POSITIONS, SlotCache, TransformerFollower
 from editfollower.physics import ACCEL_LIMIT, IDM_BOUNDS, IDMParams
 from editfollower.types import N_STATE_FEATURES, Feature
 from editfollower.windows import HISTORY_S, HORIZON_S, HZ
 
-FORMAT = "editfollower.onnx/1"
+FORMAT = "editfollower.onnx/2"  # 2: the transformer's state ``position`` (was ``step``)
 OPSET = 17
 BATCH = "batch"
 TOLERANCE = 1e-4  # [m/s^2] and state units: the export's own check of onnxruntime against torch
@@ -150,269 +156,155 @@ def _import_onnx() -> tuple[Any, Any]:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The graphs: plain torch ops of each model's begin and step (no fused training paths, no Python-side state)
+# The graphs: the model's own begin and step, its typed state flattened to tensors by field order
 
 
-def _bounded(command: Tensor) -> Tensor:
-    """The command as :func:`~editfollower.physics.rollout` applies it [m/s^2]."""
-    return command.clamp(-ACCEL_LIMIT, ACCEL_LIMIT)
-
-
-def _idm_params(params: Tensor) -> IDMParams:
-    """The (B, 6) state tensor ``[v0, T, a, b, delta, s0]`` (ordered as IDM_BOUNDS) as IDMParams of (B,) each."""
-    return IDMParams(*params.unbind(-1))
-
-
-class _Graph(nn.Module):
-    """A begin or step graph of ``model``; ``forward(*inputs)`` in the order of the graph's input names."""
-
-    def __init__(self, model: CarFollowingModel) -> None:
-        super().__init__()
-        self.model = model
-
-    def psi(self, args: Sequence[Tensor]) -> Tensor | None:
-        """The trailing psi input of an Edit_ graph, or None: a begin graph's request, a step graph's request or
-        (:func:`_carries_psi`) the state's ``psi_input``."""
-        return args[-1] if self.model.config.conditioned else None
-
-    def read_psi(self, history: Tensor, args: Sequence[Tensor]) -> Tensor | None:
-        """A begin graph's psi as the network reads it (:meth:`CarFollowingModel.request_input`)."""
-        return self.model.request_input(history, self.psi(args))
-
-    def carry(self, outputs: tuple[Tensor, ...], psi: Tensor | None) -> tuple[Tensor, ...]:
-        """Begin and step outputs, with the psi the network reads appended where the state carries it."""
-        return (*outputs, psi) if _carries_psi(self.model) else outputs
-
-
-class _LSTMBegin(_Graph):
-    def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        m = self.model
-        if m.knob is not None:  # h, c, the branch's cell state and the event's offset
-            h, c, psi_, (knob_h, knob_c), knob_event = m.begin(history, self.psi(psi))  # LSTMFollower.begin
-            return self.carry((h, c, knob_h, knob_c, knob_event), psi_)
-        psi_ = self.read_psi(history, psi)
-        return self.carry(encode(m.encoder, m.inputs(history, psi_)), psi_)
-
-
-class _LSTMStep(_Graph):
-    def forward(self, observation: Tensor, h: Tensor, c: Tensor, *rest: Tensor) -> tuple[Tensor, ...]:
-        if self.model.knob is not None:
-            knob_h, knob_c, knob_event, *psi = rest
-            state = (h, c, self.psi(psi), (knob_h, knob_c), knob_event)
-            command, (h, c, _, (knob_h, knob_c), _) = self.model.step(state, observation)  # LSTMFollower.step
-            return self.carry((_bounded(command), h, c, knob_h, knob_c, knob_event), self.psi(psi))
-        command, (h, c, _) = self.model.step((h, c, self.psi(rest)), observation)  # LSTMFollower.step: plain ops
-        return self.carry((_bounded(command), h, c), self.psi(rest))
-
-
-class _LSTMIDMBegin(_Graph):
-    def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        m = self.model
-        h, c, psi_, event_raw, params, *knob = m.begin(history, self.psi(psi))  # LSTMIDMFollower.begin
-        if m.decoder is None:
-            return (torch.stack([params.v0, params.T, params.a, params.b, params.delta, params.s0], dim=-1),)
-        if m.knob is not None:  # the branch's cell state
-            return self.carry((h, c, event_raw, *knob[0]), psi_)
-        return self.carry((h, c, event_raw) if m.step_head is not None else (h, c), psi_)
-
-
-class _LSTMIDMStep(_Graph):
-    def forward(self, observation: Tensor, *state: Tensor) -> tuple[Tensor, ...]:
-        m = self.model
-        if m.decoder is None:  # per event: the parameters begin chose
-            (params,) = state
-            command, _ = m.step((None, None, None, None, _idm_params(params)), observation)  # LSTMIDMFollower.step
-            return _bounded(command), params
-        if m.knob is not None:  # h, c, idm_raw, knob_h, knob_c, psi_input
-            h, c, event_raw, knob_h, knob_c, *psi = state
-            step_state = (h, c, self.psi(psi), event_raw, None, (knob_h, knob_c))
-            command, (h, c, _, _, _, (knob_h, knob_c)) = m.step(step_state, observation)  # LSTMIDMFollower.step
-            return self.carry((_bounded(command), h, c, event_raw, knob_h, knob_c), self.psi(psi))
-        if m.step_head is None:  # re-estimated per step (checkpoints older than the correction)
-            (h, c, *psi), event_raw = state, None
-        else:
-            h, c, event_raw, *psi = state
-        command, (h, c, *_) = m.step((h, c, self.psi(psi), event_raw, None), observation)  # LSTMIDMFollower.step
-        outputs = (_bounded(command), h, c) if event_raw is None else (_bounded(command), h, c, event_raw)
-        return self.carry(outputs, self.psi(psi))
-
-
-class _IDMBegin(_Graph):
-    def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        p = self.model.begin(history, self.psi(psi))  # IDMFollower.begin: global, or per request for Edit_IDM
-        values = torch.stack([p.v0, p.T, p.a, p.b, p.delta, p.s0], dim=-1)  # (6,) or (B, 6)
-        return (torch.zeros_like(history[:, 0, :1]) + values,)  # (B, 6): history gives B
-
-
-class _IDMStep(_Graph):
-    def forward(self, observation: Tensor, params: Tensor) -> tuple[Tensor, ...]:
-        command, _ = self.model.step(_idm_params(params), observation)  # IDMFollower.step
-        return _bounded(command), params
-
-
-def _encoder_layer(layer: nn.TransformerEncoderLayer, x: Tensor) -> Tensor:
-    """nn.TransformerEncoderLayer (norm_first, no mask, eval) on x (B, H, D) in plain ops: its nn.MultiheadAttention
-    traces with the batch and history sizes frozen into reshapes; here only the width is split."""
-    attention = layer.self_attn
-    split = lambda t: t.unflatten(-1, (attention.num_heads, -1)).transpose(1, 2)  # noqa: E731 (B, heads, H, d)
-    q, k, v = (
-        split(t) for t in F.linear(layer.norm1(x), attention.in_proj_weight, attention.in_proj_bias).chunk(3, -1)
-    )
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    attended = torch.matmul(torch.softmax(torch.matmul(q, k.transpose(-1, -2)) * scale, dim=-1), v)
-    x = x + attention.out_proj(attended.transpose(1, 2).flatten(-2))
-    return x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
-
-
-class _TransformerBegin(_Graph):
-    """Encoder and cross-attention keys/values of TransformerFollower.begin; an empty fixed-capacity cache."""
-
-    def __init__(self, model: TransformerFollower, max_steps: int) -> None:
-        super().__init__(model)
-        self.max_steps = max_steps
-
-    def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
-        m, psi_ = self.model, self.read_psi(history, psi)
-        x = m.embed_history(m.network_inputs(history, psi_)) + m.positions[: history.shape[1]]
-        for layer in m.encoder.layers:
-            x = _encoder_layer(layer, x)
-        memory = m.encoder_norm(x)  # (B, H, D)
-        state: list[Tensor] = [torch.zeros_like(history[:, 0, 0], dtype=torch.long)]
-        for layer in m.decoder:
-            k, v = layer.memory(memory)  # (B, heads, H, d)
-            # from the input itself: the exporter folds zeros_like(k)'s shape to a constant, batch size included
-            size = (1, layer.heads, self.max_steps, k.shape[-1])
-            empty = [torch.zeros_like(history[:, 0, :1]).unsqueeze(-1).unsqueeze(-1).repeat(size) for _ in "kv"]
-            state += [*empty, k, v]
-        if m.knob is not None:  # the branch's cell state and the event's offset
-            (knob_h, knob_c), knob_event = m.knob_begin(history, psi_)
-            state += [knob_h, knob_c, knob_event]
-        return self.carry(tuple(state), psi_)
-
-
-class SlotCache:
-    """A decoder layer's :class:`~editfollower.models.transformer.Cache` as ONNX graph state: the horizon tokens'
-    keys and values in a fixed capacity C, written one slot per step with the unwritten slots masked out, so
-    the attention equals that of the growing cache step for step.
+class _Layout:
+    """How a model's typed state (a NamedTuple: :class:`~editfollower.models.lstm.LSTMState`, ...) travels as graph
+    tensors, by field order: a None field stays out; a tensor is itself; :class:`IDMParams` one (B, 6) tensor
+    ``[v0, T, a, b, delta, s0]``; an int position a (B,) int64 tensor; the transformer's caches
+    (:class:`SlotCache`) four tensors per decoder layer. The ``psi`` field (the psi the network reads) is the
+    state's tensor ``psi_input`` for a relative model (only begin sees the history it is relative to) and the step
+    graph's input ``psi`` for an absolute one (the request itself: a caller may change it at any step).
 
     Attributes:
-        k, v: (B, heads, C, D / heads), after :meth:`attend_self` with this step's token in slot ``slot``.
+        state_type: the NamedTuple class. kinds: field -> how it travels (``none``, ``tensor``, ``params``,
+            ``position``, ``caches``, ``psi_input``, ``psi``). names: the state tensors' names, in order.
+        step_psi: whether the step graph takes ``psi`` as an input.
     """
 
-    def __init__(self, k: Tensor, v: Tensor, memory_k: Tensor, memory_v: Tensor, slot: Tensor) -> None:
-        """k, v: the cache (B, heads, C, D / heads); memory_k, memory_v: the history's (B, heads, H, D / heads);
-        slot: (B,) int64, this step's token index since begin."""
-        self.k, self.v, self.memory_k, self.memory_v = k, v, memory_k, memory_v
-        slots = torch.arange(k.shape[2], device=slot.device)
-        self.written = (slots.unsqueeze(0) == slot.unsqueeze(1))[:, None, :, None]  # (B, 1, C, 1): this slot
-        self.valid = (slots.unsqueeze(0) <= slot.unsqueeze(1))[:, None, :]  # (B, 1, C): it and the earlier ones
-        self.scale = 1.0 / math.sqrt(k.shape[-1])
+    def __init__(self, template: Any, relative: bool) -> None:
+        """``template``: a state from the model's begin (which fields it fills); ``relative``: whether the model
+        reads its request relative to the history."""
+        self.state_type = type(template)
+        self.kinds: dict[str, str] = {}
+        self.names: list[str] = []
+        for field, value in zip(template._fields, template, strict=True):
+            kind = self._kind(field, value, relative)
+            self.kinds[field] = kind
+            if kind == "caches":
+                self.names += [
+                    f"{n}_{i}" for i in range(len(value)) for n in ("key", "value", "memory_key", "memory_value")
+                ]
+            elif kind == "psi_input":
+                self.names.append("psi_input")
+            elif kind not in ("none", "psi"):
+                self.names.append(field)
+        self.step_psi = "psi" in self.kinds.values()
 
-    def split(self, x: Tensor) -> Tensor:
-        """(B, D) -> (B, heads, D / heads)."""
-        return x.unflatten(-1, (self.k.shape[1], -1))
+    @staticmethod
+    def _kind(field: str, value: Any, relative: bool) -> str:
+        if value is None:
+            return "none"
+        if field == "psi":
+            return "psi_input" if relative else "psi"
+        if isinstance(value, IDMParams):
+            return "params"
+        if isinstance(value, int):
+            return "position"
+        return "caches" if isinstance(value, tuple) else "tensor"
 
-    def attend(self, q: Tensor, keys: Tensor, values: Tensor, mask: Tensor | None = None) -> Tensor:
-        """Single-query attention: q (B, D), keys/values (B, heads, T, d), mask (B, 1, T) True where a key
-        counts -> (B, D)."""
-        scores = torch.matmul(self.split(q).unsqueeze(2), keys.transpose(-1, -2)).squeeze(2) * self.scale
-        if mask is not None:
-            scores = scores.masked_fill(~mask, -math.inf)  # (B, heads, T)
-        return torch.matmul(torch.softmax(scores, dim=-1).unsqueeze(2), values).squeeze(2).flatten(1)
+    def flatten(self, state: Any, history: Tensor | None = None) -> tuple[Tensor, ...]:
+        """The state's tensors in :attr:`names` order; ``history`` (B, H, 4), in a begin graph, sets the batch of
+        the fields a begin leaves without one (a global IDM's parameters, the first position)."""
+        out: list[Tensor] = []
+        for field, value in zip(state._fields, state, strict=True):
+            kind = self.kinds[field]
+            if kind == "params":
+                values = torch.stack(list(value.as_dict().values()), dim=-1)  # (6,) or (B, 6)
+                out.append(values if history is None else torch.zeros_like(history[:, 0, :1]) + values)
+            elif kind == "position":
+                out.append(value if history is None else torch.zeros_like(history[:, 0, 0], dtype=torch.long) + value)
+            elif kind == "caches":
+                out += [t for cache in value for t in cache.tensors()]
+            elif kind in ("tensor", "psi_input"):
+                out.append(value)
+        return tuple(out)
 
-    def attend_self(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
-        self.k = torch.where(self.written, self.split(k).unsqueeze(2), self.k)
-        self.v = torch.where(self.written, self.split(v).unsqueeze(2), self.v)
-        return self.attend(q, self.k, self.v, self.valid)
-
-    def attend_memory(self, q: Tensor) -> Tensor:
-        return self.attend(q, self.memory_k, self.memory_v)
-
-
-class _TransformerStep(_Graph):
-    """TransformerFollower.step itself, each layer's cache a :class:`SlotCache` of the graph's state inputs."""
-
-    def forward(self, observation: Tensor, slot: Tensor, *rest: Tensor) -> tuple[Tensor, ...]:
-        m = self.model
-        state = rest[: 4 * len(m.decoder)]
-        caches = [SlotCache(*state[4 * i : 4 * i + 4], slot) for i in range(len(m.decoder))]
-        capacity = state[0].shape[2]
-        # the history's length H, then one position per decoded token
-        position = slot + state[2].shape[2]
-        step_state = {"caches": caches, "position": position, "psi": self.psi(rest)}
-        if m.knob is not None:  # knob_h, knob_c, knob_event after the caches
-            knob_h, knob_c, knob_event = rest[4 * len(m.decoder) : 4 * len(m.decoder) + 3]
-            step_state["knob"] = ((knob_h, knob_c), knob_event)
-        command, step_state = m.step(step_state, observation)  # TransformerFollower.step
-        # past the capacity the token has no slot: NaN, not a silently wrong command
-        command = torch.where(slot < capacity, _bounded(command), torch.full_like(command, math.nan))
-        next_state = [t for cache in caches for t in (cache.k, cache.v, cache.memory_k, cache.memory_v)]
-        if m.knob is not None:
-            (knob_h, knob_c), knob_event = step_state["knob"]
-            next_state += [knob_h, knob_c, knob_event]
-        return self.carry((command, slot + 1, *next_state), self.psi(rest))
-
-
-def _graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Graph, _Graph, list[str]]:
-    """(begin graph, step graph, state names) of ``model``; a relative model's step reads its psi from the state
-    (:func:`_carries_psi`), its last entry ``psi_input``."""
-    begin, step, state = _architecture_graphs(model, max_steps)
-    return begin, step, [*state, "psi_input"] if _carries_psi(model) else state
-
-
-def _architecture_graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Graph, _Graph, list[str]]:
-    """(begin graph, step graph, state names without ``psi_input``) of ``model``."""
-    if isinstance(model, LSTMFollower):
-        knob = ["knob_h", "knob_c", "knob_event"] if model.knob is not None else []  # the knob branch's state
-        return _LSTMBegin(model), _LSTMStep(model), ["h", "c", *knob]
-    if isinstance(model, LSTMIDMFollower):
-        state = ["idm_params"] if model.decoder is None else ["h", "c"]
-        if model.step_head is not None:  # the event's raw parameters, which every step corrects
-            state.append("idm_raw")
-        if model.knob is not None:  # the knob branch's cell
-            state += ["knob_h", "knob_c"]
-        return _LSTMIDMBegin(model), _LSTMIDMStep(model), state
-    if isinstance(model, IDMFollower):
-        return _IDMBegin(model), _IDMStep(model), ["idm_params"]
-    if isinstance(model, TransformerFollower):
-        state = ["step"] + [
-            f"{name}_{i}" for i in range(len(model.decoder)) for name in ("key", "value", "memory_key", "memory_value")
-        ]
-        if model.knob is not None:  # the knob branch's state
-            state += ["knob_h", "knob_c", "knob_event"]
-        return _TransformerBegin(model, max_steps), _TransformerStep(model), state
-    raise EditFollowerError(f"ONNX export does not know the model class {type(model).__name__}")
+    def unflatten(self, tensors: Sequence[Tensor], psi: Tensor | None) -> Any:
+        """The typed state from :meth:`flatten`'s tensors, and the step graph's request ``psi`` where it takes one."""
+        values: dict[str, Any] = {}
+        rest = iter(tensors)
+        for field, kind in self.kinds.items():
+            if kind == "none":
+                values[field] = None
+            elif kind == "psi":
+                values[field] = psi
+            elif kind == "params":
+                values[field] = IDMParams(*next(rest).unbind(-1))
+            elif kind == "caches":  # after the position, which says where each cache writes next
+                layers = sum(name.startswith("key_") for name in self.names)
+                tensors_ = [next(rest) for _ in range(4 * layers)]
+                position = values["position"]
+                values[field] = tuple(
+                    SlotCache.resume(*tensors_[i : i + 4], position) for i in range(0, len(tensors_), 4)
+                )
+            else:
+                values[field] = next(rest)
+        return self.state_type(**values)
 
 
-def _step_uses_psi(model: CarFollowingModel) -> bool:
-    """Whether an Edit_ model's step reads psi (Edit_IDM's and per-event lstm_idm's psi act in begin only)."""
-    if not model.config.conditioned or isinstance(model, IDMFollower):
-        return False
-    return not (isinstance(model, LSTMIDMFollower) and model.decoder is None)
+class _Begin(nn.Module):
+    """The begin graph: ``history`` (B, H, 4) [, ``psi`` (B,)] -> the state tensors of the model's own ``begin``."""
+
+    def __init__(self, model: CarFollowingModel, layout: _Layout, options: dict[str, Any]) -> None:
+        super().__init__()
+        self.model, self.layout, self.options = model, layout, options
+
+    def forward(self, history: Tensor, *psi: Tensor) -> tuple[Tensor, ...]:
+        state = self.model.begin(history, psi[0] if psi else None, **self.options)
+        return self.layout.flatten(state, history)
 
 
-def _carries_psi(model: CarFollowingModel) -> bool:
-    """Whether the psi a step reads travels in the state (``psi_input``, from begin): a relative model's network
-    reads the request's departure from the style of the history, which only begin sees."""
-    return _step_uses_psi(model) and model.config.request == "relative"
+class _Step(nn.Module):
+    """The step graph: ``observation`` (B, 4), the state tensors [, ``psi`` (B,)] -> the command of the model's own
+    ``step`` (B,) [m/s^2] and the next state tensors."""
+
+    def __init__(self, model: CarFollowingModel, layout: _Layout) -> None:
+        super().__init__()
+        self.model, self.layout = model, layout
+
+    def forward(self, observation: Tensor, *inputs: Tensor) -> tuple[Tensor, ...]:
+        n = len(self.layout.names)
+        psi = inputs[n] if self.layout.step_psi else None
+        command, state = self.model.step(self.layout.unflatten(inputs[:n], psi), observation)
+        return (command, *self.layout.flatten(state))
 
 
-def _step_reads_psi(model: CarFollowingModel) -> bool:
-    """Whether the step graph takes the request ``psi`` as an input (an absolute model whose step uses it)."""
-    return _step_uses_psi(model) and not _carries_psi(model)
+def _graphs(model: CarFollowingModel, max_steps: int) -> tuple[_Begin, _Step, _Layout]:
+    """(begin graph, step graph, state layout) of ``model``; the transformer's caches are fixed-capacity
+    :class:`SlotCache` objects of ``max_steps`` tokens."""
+    options = {"cache": SlotCache.empty(max_steps)} if isinstance(model, TransformerFollower) else {}
+    with torch.no_grad():
+        history = _example(1, 2, 0)
+        psi = _psi_example(model, 1, 0) if model.config.conditioned else None
+        template = model.begin(history, psi, **options)
+    layout = _Layout(template, model.config.request == "relative")
+    return _Begin(model, layout, options), _Step(model, layout), layout
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # Export
 
 
-def _to_onnx(graph: _Graph, args: tuple[Tensor, ...], inputs: list[str], outputs: list[str], dynamic: dict) -> bytes:
+@contextlib.contextmanager
+def _unfused_attention() -> Iterator[None]:
+    """nn.TransformerEncoderLayer's plain ops, not its fused inference kernel (which has no ONNX form)."""
+    before = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        yield
+    finally:
+        torch.backends.mha.set_fastpath_enabled(before)
+
+
+def _to_onnx(graph: nn.Module, args: tuple[Tensor, ...], inputs: list[str], outputs: list[str], dynamic: dict) -> bytes:
     """Serialized ONNX of ``graph`` traced on ``args`` (TorchScript exporter, dynamic axes as given)."""
     buffer = io.BytesIO()
     options: dict[str, Any] = {}
     if "dynamo" in inspect.signature(torch.onnx.export).parameters:
         options["dynamo"] = False
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _unfused_attention():
         # the exporter's deprecation notice, and tracer notes on nn.LSTM's internals: the
         # export is checked in onnxruntime at another batch size and history length below
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
@@ -464,11 +356,11 @@ def _with_metadata(onnx: Any, data: bytes, metadata: dict[str, str]) -> bytes:
     return proto.SerializeToString()
 
 
-def _check(ort: Any, data: bytes, graph: _Graph, args: tuple[Tensor, ...], inputs: list[str], what: str) -> None:
+def _check(ort: Any, data: bytes, graph: nn.Module, args: tuple[Tensor, ...], inputs: list[str], what: str) -> None:
     """Run the serialized graph in onnxruntime on ``args``; refuse an export whose outputs differ from torch's."""
     session = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
     got = session.run(None, {name: a.numpy() for name, a in zip(inputs, args, strict=True)})
-    with torch.no_grad():
+    with torch.no_grad(), _unfused_attention():
         want = graph(*args)
     for output, value, reference in zip(session.get_outputs(), got, want, strict=True):
         reference = reference.numpy()
@@ -508,59 +400,37 @@ def export_model(
         EditFollowerError: an unusable ``max_steps``, or an export whose onnxruntime outputs differ from torch.
     """
     onnx, ort = _import_onnx()
-    config = model.config
-    capacity = int(max_steps if max_steps is not None else horizon_steps)
-    if isinstance(model, TransformerFollower):
-        if capacity < 1 or history_steps + capacity > MAX_POSITIONS:
-            raise EditFollowerError(
-                f"transformer export: max_steps must be 1 .. {MAX_POSITIONS - history_steps} "
-                f"(history {history_steps} + decoded steps within the {MAX_POSITIONS} positions), got {capacity}"
-            )
-    elif max_steps is not None:
-        raise EditFollowerError(f"max_steps is for the transformer's cache; {config.display_name} has no cache")
-    original = model
-    model = _frozen_copy(model)
-    begin, step, state = _graphs(model, capacity)
-    psi_in = ["psi"] if config.conditioned else []
-    begin_inputs, begin_outputs = ["history", *psi_in], list(state)
-    step_inputs = ["observation", *state, *(["psi"] if _step_reads_psi(model) else [])]
+    capacity = _capacity(model, history_steps, horizon_steps, max_steps)
+    original, model = model, _frozen_copy(model)
+    begin, step, layout = _graphs(model, capacity)
+    state = layout.names
+    begin_inputs = ["history", *(["psi"] if model.config.conditioned else [])]
+    step_inputs = ["observation", *state, *(["psi"] if layout.step_psi else [])]
     step_outputs = ["acceleration", *(f"next_{name}" for name in state)]
-
-    def arguments(batch: int, steps: int, seed: int, advance: int) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
-        """Example (begin inputs, step inputs); the step's state ``advance`` torch steps after begin."""
-        history = _example(batch, steps, seed)
-        psi = _psi_example(model, batch, seed)
-        begin_args = (history, *([psi] if psi_in else []))
-        step_psi = [psi] if "psi" in step_inputs else []
-        observation = history[:, -1].clone()
-        with torch.no_grad():
-            state_now = begin(*begin_args)
-            for _ in range(advance):
-                _, *state_now = step(observation, *state_now, *step_psi)
-        return begin_args, (observation, *state_now, *step_psi)
-
-    trace_begin, trace_step = arguments(2, history_steps, 0, advance=0)
-    begin_data = _to_onnx(
-        begin, trace_begin, begin_inputs, begin_outputs, _dynamic_axes(begin_inputs + begin_outputs, "history")
-    )
+    # the transformer's begin takes exactly H rows: traced nn.MultiheadAttention freezes the sequence length
+    history_axis = None if isinstance(model, TransformerFollower) else "history"
+    trace_begin, trace_step = _arguments(begin, step, layout, 2, history_steps, 0, advance=0)
+    begin_data = _to_onnx(begin, trace_begin, begin_inputs, state, _dynamic_axes(begin_inputs + state, history_axis))
     step_data = _to_onnx(step, trace_step, step_inputs, step_outputs, _dynamic_axes(step_inputs + step_outputs))
     common = _metadata(original, path, dt, history_steps, horizon_steps, capacity, state, info)
     common.update(
         begin_inputs=json.dumps(begin_inputs),
-        begin_outputs=json.dumps(begin_outputs),
+        begin_outputs=json.dumps(state),
         step_inputs=json.dumps(step_inputs),
         step_outputs=json.dumps(step_outputs),
     )
-    begin_data = _with_metadata(
-        onnx,
-        begin_data,
-        {**common, "graph": "begin", "inputs": common["begin_inputs"], "outputs": common["begin_outputs"]},
+    begin_data, step_data = (
+        _with_metadata(
+            onnx,
+            data,
+            {**common, "graph": graph, "inputs": common[f"{graph}_inputs"], "outputs": common[f"{graph}_outputs"]},
+        )
+        for graph, data in (("begin", begin_data), ("step", step_data))
     )
-    step_data = _with_metadata(
-        onnx, step_data, {**common, "graph": "step", "inputs": common["step_inputs"], "outputs": common["step_outputs"]}
-    )
-    # checked at another batch size, history length and step than traced: what the tracer froze shows here
-    check_begin, check_step = arguments(3, history_steps + 3, 1, advance=2)
+    # checked at another batch size, history length (where it is dynamic) and step than traced: what the tracer
+    # froze shows here
+    check_history = history_steps if history_axis is None else history_steps + 3
+    check_begin, check_step = _arguments(begin, step, layout, 3, check_history, 1, advance=2)
     _check(ort, begin_data, begin, check_begin, begin_inputs, "begin")
     _check(ort, step_data, step, check_step, step_inputs, "step")
 
@@ -574,9 +444,41 @@ def export_model(
         step_inputs=tuple(step_inputs),
         step_outputs=tuple(step_outputs),
         begin_inputs=tuple(begin_inputs),
-        begin_outputs=tuple(begin_outputs),
+        begin_outputs=tuple(state),
         metadata=common,
     )
+
+
+def _capacity(model: CarFollowingModel, history_steps: int, horizon_steps: int, max_steps: int | None) -> int:
+    """The transformer's cache capacity (``max_steps``, default ``horizon_steps``), checked; ``horizon_steps`` for
+    the other models, which refuse ``max_steps``."""
+    capacity = int(max_steps if max_steps is not None else horizon_steps)
+    if isinstance(model, TransformerFollower):
+        if capacity < 1 or history_steps + capacity > MAX_POSITIONS:
+            raise EditFollowerError(
+                f"transformer export: max_steps must be 1 .. {MAX_POSITIONS - history_steps} "
+                f"(history {history_steps} + decoded steps within the {MAX_POSITIONS} positions), got {capacity}"
+            )
+    elif max_steps is not None:
+        raise EditFollowerError(f"max_steps is for the transformer's cache; {model.config.display_name} has no cache")
+    return capacity
+
+
+def _arguments(
+    begin: _Begin, step: _Step, layout: _Layout, batch: int, steps: int, seed: int, advance: int
+) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+    """Example (begin inputs, step inputs) of ``batch`` histories of ``steps`` rows; the step's state ``advance``
+    torch steps after begin."""
+    history = _example(batch, steps, seed)
+    psi = _psi_example(begin.model, batch, seed)
+    begin_args = (history, psi) if begin.model.config.conditioned else (history,)
+    step_psi = (psi,) if layout.step_psi else ()
+    observation = history[:, -1].clone()
+    with torch.no_grad(), _unfused_attention():
+        state = begin(*begin_args)
+        for _ in range(advance):
+            _, *state = step(observation, *state, *step_psi)
+    return begin_args, (observation, *state, *step_psi)
 
 
 def _frozen_copy(model: CarFollowingModel) -> CarFollowingModel:

@@ -15,7 +15,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Protocol
 
@@ -62,8 +62,13 @@ class IDMParams:
     @classmethod
     def from_raw(cls, raw: Tensor) -> IDMParams:
         """Squash unconstrained values (..., 6), ordered as :data:`IDM_BOUNDS`, into the physical bounds."""
-        values = [lo + (hi - lo) * torch.sigmoid(raw[..., i]) for i, (lo, hi) in enumerate(IDM_BOUNDS.values())]
-        return cls(*values)
+        return cls.from_unit([torch.sigmoid(raw[..., i]) for i in range(len(IDM_BOUNDS))])
+
+    @classmethod
+    def from_unit(cls, unit: Sequence[Tensor]) -> IDMParams:
+        """The parameters from their squashed values ``sigmoid(raw)`` in (0, 1), one tensor each, ordered as
+        :data:`IDM_BOUNDS` (a fast path that keeps the sigmoid for its backward passes them in its own layout)."""
+        return cls(*(lo + (hi - lo) * u for u, (lo, hi) in zip(unit, IDM_BOUNDS.values(), strict=True)))
 
     @staticmethod
     def raw_from_values(values: dict[str, float]) -> Tensor:

@@ -1,10 +1,14 @@
 """Optional fast paths: accelerators of a model's plain ``begin`` / ``step``, kept apart from the models.
 
 A model module is the whole definition of a model; a fast path computes the same numbers faster (to float
-rounding, tests/test_physics_speed_equivalence.py) and is registered here per model class (the exact class: a
-subclass that changes the architecture gets none). A model without one, a changed architecture, or any model
-with the switch off trains and runs through its plain ``begin`` / ``step`` (:func:`editfollower.physics.rollout`
-falls back to the stepped loop; the Follower to ``model.step``).
+rounding, tests/test_physics_speed_equivalence.py) from the model's own typed state (its ``begin``) and weights,
+and is registered here per model class (the exact class: a subclass that changes the architecture gets none).
+The model module registers its fast paths when it is imported: it imports its fast path module, which never
+imports a model (this package is a leaf below the models; :mod:`editfollower.physics` consults its registry).
+
+A model without one, a changed architecture, or any model with the switch off trains and runs through its plain
+``begin`` / ``step`` (:func:`editfollower.physics.rollout` falls back to the stepped loop; the Follower to
+``model.step``).
 
 Switch: the environment variable ``EDITFOLLOWER_FAST_PATHS=0`` (read at every call) turns every fast path off;
 in code, ``with fastpath.disabled():`` / ``with fastpath.enabled():`` or :func:`set_enabled` override it.
@@ -16,15 +20,15 @@ Two kinds, each optional per class:
 - ``rollout(model, history, leader_speed, dt, psi)``: a whole training rollout with gradients
   (:class:`~editfollower.physics.Rollout`), or None to decline.
 
-Registered: ``lstm``'s inference (:mod:`editfollower.fastpath.lstm`); per-step (correcting) ``lstm_idm``'s
-training rollout and inference (:mod:`editfollower.fastpath.lstm_idm`); the ``transformer``'s training rollout
+Registered (by :mod:`editfollower.models.lstm`, ``lstm_idm`` and ``transformer``): ``lstm``'s inference
+(:mod:`editfollower.fastpath.lstm`); per-step (correcting) ``lstm_idm``'s training rollout and inference
+(:mod:`editfollower.fastpath.lstm_idm`); the ``transformer``'s training rollout
 (:mod:`editfollower.fastpath.transformer`).
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -33,8 +37,6 @@ from typing import Any, Protocol
 from torch import Tensor
 
 ENV = "EDITFOLLOWER_FAST_PATHS"  # "0" (or "false", "off", "no") turns every fast path off
-#: modules that register the project's fast paths when imported
-BUILTIN = ("editfollower.fastpath.lstm", "editfollower.fastpath.lstm_idm", "editfollower.fastpath.transformer")
 
 
 class InferenceStep(Protocol):
@@ -59,7 +61,6 @@ class FastPath:
 
 
 _registry: dict[type, FastPath] = {}
-_builtin_loaded = False
 _override: bool | None = None  # set_enabled / enabled() / disabled(); None: the environment decides
 
 
@@ -108,13 +109,8 @@ def _overridden(value: bool) -> Iterator[None]:
 
 def find(model: Any) -> FastPath | None:
     """The fast paths registered for ``type(model)``, or None (none registered, or switched off)."""
-    global _builtin_loaded
     if not is_enabled():
         return None
-    if not _builtin_loaded:  # on first use: the built-in modules import the models, which import physics
-        _builtin_loaded = True
-        for name in BUILTIN:
-            importlib.import_module(name)
     return _registry.get(type(model))
 
 

@@ -1,6 +1,6 @@
 """Inference fast path of ``lstm``: the decoder step as a forward-only cell in a transposed layout (the encoder
 is the model's own ``begin``); :class:`InferenceCell` also serves ``lstm_idm``'s
-(:mod:`editfollower.fastpath.lstm_idm`).
+(:mod:`editfollower.fastpath.lstm_idm`). :mod:`editfollower.models.lstm` registers it.
 
 Controllers and evaluation step vehicles one step at a time without gradients, where a step of the plain
 modules is many small calls (``nn.LSTMCell``, the head or the IDM-parameter heads, the concatenations, the
@@ -13,13 +13,16 @@ the model's head read it. The numbers are those of the models' own ``step`` to f
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor, nn
 
-from editfollower import fastpath
-from editfollower.models.lstm import LSTMFollower
 from editfollower.physics import ACCEL_LIMIT
 from editfollower.types import N_STATE_FEATURES
+
+if TYPE_CHECKING:  # the model module registers this fast path: it imports this module, not the other way round
+    from editfollower.models.lstm import LSTMFollower
 
 
 class InferenceCell:
@@ -92,9 +95,10 @@ class LSTMInference:
 
     def __init__(self, model: LSTMFollower, history: Tensor, psi: Tensor | None) -> None:
         """history (B, H, 4) raw, psi (B,) raw (None: baseline)."""
-        h, c, psi = model.begin(history, psi)  # the model's own encoder, and the psi its network reads
+        state = model.begin(history, psi)  # the model's own encoder, and the psi its network reads
+        h = state.h
         first, last = model.head[0], model.head[2]
-        self.cell = InferenceCell(cell_weights(model.decoder), h, c, _psi_input(model, psi))
+        self.cell = InferenceCell(cell_weights(model.decoder), h, state.c, _psi_input(model, state.psi))
         self.mean, self.std = model.state_mean, model.state_std
         d = h.shape[1]
         self.w_first = self.cell.stack(first.weight[:, :d], first.weight[:, d:], first.bias)  # head columns [h, x]
@@ -115,6 +119,3 @@ def lstm_inference(model: LSTMFollower, history: Tensor, psi: Tensor | None, hor
         return None
     with torch.no_grad():
         return LSTMInference(model, history, psi)
-
-
-fastpath.register(LSTMFollower, inference=lstm_inference)

@@ -23,21 +23,25 @@ that re-estimates its parameters (``idm_step_correction=False``, checkpoints old
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor
 
-from editfollower import fastpath
 from editfollower.fastpath.lstm import InferenceCell, cell_weights
-from editfollower.models.lstm_idm import N_IDM, LSTMIDMFollower
 from editfollower.physics import IDM_BOUNDS, IDMParams, Rollout, advance, idm_acceleration
 from editfollower.types import N_STATE_FEATURES, Feature
 
+if TYPE_CHECKING:  # the model module registers this fast path: it imports this module, not the other way round
+    from editfollower.models.lstm_idm import LSTMIDMFollower
 
-def _bounds(like: Tensor) -> tuple[Tensor, Tensor]:
-    """Lower bounds and widths (6, 1) of :data:`IDM_BOUNDS`, in ``like``'s dtype and device."""
-    lo = like.new_tensor([lo for lo, _ in IDM_BOUNDS.values()])
-    scale = like.new_tensor([hi - lo for lo, hi in IDM_BOUNDS.values()])
-    return lo.unsqueeze(1), scale.unsqueeze(1)
+N_IDM = len(IDM_BOUNDS)  # raw parameters, rows ordered as IDM_BOUNDS
+
+
+def _widths(like: Tensor) -> Tensor:
+    """Widths (6, 1) of :data:`IDM_BOUNDS` (the squash's derivative, ``width sigmoid'``), in ``like``'s dtype and
+    device."""
+    return like.new_tensor([hi - lo for lo, hi in IDM_BOUNDS.values()]).unsqueeze(1)
 
 
 def _observed(observation: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -130,7 +134,7 @@ class DecoderStep:
                 self.gate_bias = gate_bias
             else:  # psi's column times psi
                 self.gate_bias = torch.addr(gate_bias.expand(len(z), -1), z, cell.weight_ih[:, N_STATE_FEATURES])
-            self.lo, self.scale = _bounds(h0)
+            self.scale = _widths(h0)
             self.h, self.c = h0.detach(), c0.detach()
         self.saved: list[tuple[Tensor, ...]] = []  # per step: x, h_prev, gate activations, c_prev, tanh c, h
         self.observations: list[Tensor] = []
@@ -148,8 +152,8 @@ class DecoderStep:
         raw = self.event + correction[:N_IDM]  # the event's parameters + step_head
         if self.z is not None:  # + z step_slope_head
             raw.addcmul_(self.z, correction[N_IDM:])
-        sig = raw.sigmoid_()
-        params = IDMParams(*sig.mul(self.scale).add_(self.lo).unbind(0))  # IDMParams.from_raw
+        sig = raw.sigmoid_()  # kept for the backward: IDMParams.from_raw in the (6, B) layout
+        params = IDMParams.from_unit(sig.unbind(0))
         self.saved.append((x, h_prev, gates, c_prev, tanh_c, self.h))
         self.observations.append(observation)
         self.sigmoids.append(sig)
@@ -159,7 +163,7 @@ class DecoderStep:
     def _start_backward(self) -> None:
         """The IDM's derivatives at every step, the recurrent adjoints and the gradient accumulators."""
         sig = torch.stack(self.sigmoids, dim=1)  # (6, F, B)
-        params = sig * self.scale.unsqueeze(2) + self.lo.unsqueeze(2)  # the forward's parameters, op for op
+        params = torch.stack(list(IDMParams.from_unit(sig.unbind(0)).as_dict().values()))  # the forward's, op for op
         d_params, self.d_obs_idm = idm_derivatives(torch.stack(self.observations), params, self.coolness)
         d_raw = d_params * ((1.0 - sig) * sig * self.scale.unsqueeze(2))  # through the squash
         self.d_head = d_raw if self.z is None else torch.cat([d_raw, d_raw * self.z])  # [step | step slope] head
@@ -268,12 +272,12 @@ def lstm_idm_rollout(
     data_grad = history.requires_grad or leader_speed.requires_grad or (psi is not None and psi.requires_grad)
     if model.step_head is None or model.knob is not None or data_grad:
         return None
-    h, c, psi, event_raw, _ = model.begin(history, psi)  # the model's own encoder and event heads, under autograd
+    state = model.begin(history, psi)  # the model's own encoder and event heads, under autograd
     z = None
     if model.config.conditioned:
         with torch.no_grad():
-            z = model.standardize_psi(psi)
-    step = DecoderStep(model, h, c, event_raw, z)
+            z = model.standardize_psi(state.psi)
+    step = DecoderStep(model, state.h, state.c, state.idm_raw, z)
     start = history[:, -1, : Feature.DV].contiguous()  # [gap, v_leader, v_follower]
     outputs = ClosedLoop.apply(step, start, leader_speed.contiguous(), float(dt), *step.inputs)
     return Rollout(*outputs)  # speed, gap, acceleration, command
@@ -286,16 +290,15 @@ class LSTMIDMInference:
 
     def __init__(self, model: LSTMIDMFollower, history: Tensor, psi: Tensor | None) -> None:
         """history (B, H, 4) raw, psi (B,) raw (None: baseline)."""
-        h, c, psi, event_raw, _ = model.begin(history, psi)  # the model's own encoder and event heads
-        self.z = model.standardize_psi(psi) if model.config.conditioned else None  # (B,) or None
-        self.cell = InferenceCell(cell_weights(model.decoder), h, c, self.z)
+        state = model.begin(history, psi)  # the model's own encoder and event heads
+        self.z = model.standardize_psi(state.psi) if model.config.conditioned else None  # (B,) or None
+        self.cell = InferenceCell(cell_weights(model.decoder), state.h, state.c, self.z)
         self.mean, self.std = model.state_mean, model.state_std
         self.coolness = model.config.coolness
         heads = [model.step_head] + ([model.step_slope_head] if self.z is not None else [])
         weight, bias = torch.cat([head.weight for head in heads]), torch.cat([head.bias for head in heads])
         self.w_head = self.cell.stack(weight, None, bias)  # (6 or 12, K): the heads read h alone
-        self.event = event_raw.t().contiguous()  # (6, B)
-        self.lo, self.scale = _bounds(h)
+        self.event = state.idm_raw.t().contiguous()  # (6, B)
 
     def forward(self, k: int, observation: Tensor) -> Tensor:
         """observation (B, 4) raw -> (B,) IDM command [m/s^2] (``k`` is not needed)."""
@@ -304,7 +307,7 @@ class LSTMIDMInference:
         raw = correction[:N_IDM].add_(self.event)  # the event's parameters + step_head
         if self.z is not None:  # + z step_slope_head
             raw.addcmul_(self.z, correction[N_IDM:])
-        params = IDMParams(*raw.sigmoid_().mul_(self.scale).add_(self.lo).unbind(0))  # IDMParams.from_raw
+        params = IDMParams.from_unit(raw.sigmoid_().unbind(0))  # IDMParams.from_raw in the (6, B) layout
         gap, v_follower, v_leader = _observed(observation)
         return idm_acceleration(gap, v_follower, v_leader, params, self.coolness)
 
@@ -318,6 +321,3 @@ def lstm_idm_inference(
         return None
     with torch.no_grad():
         return LSTMIDMInference(model, history, psi)
-
-
-fastpath.register(LSTMIDMFollower, inference=lstm_idm_inference, rollout=lstm_idm_rollout)

@@ -7,18 +7,21 @@ keys and values live in buffers that a step writes one slot of, outside autograd
 and value gradients of :data:`LayerCache.CHUNK` steps at once with one batched product: the attention is
 memory-bound, so touching the whole cache once per chunk instead of once per step is what pays. Same numbers as
 the plain cache to float rounding (tests/test_physics_speed_equivalence.py). Inference keeps the plain cache.
+:mod:`editfollower.models.transformer` registers it.
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
-from editfollower import fastpath
-from editfollower.models.transformer import TransformerFollower
 from editfollower.physics import Rollout, closed_loop
+
+if TYPE_CHECKING:  # the model module registers this fast path: it imports this module, not the other way round
+    from editfollower.models.transformer import TransformerFollower
 
 
 class LayerCache:
@@ -232,6 +235,3 @@ def transformer_rollout(
         return command
 
     return closed_loop(step, history, leader_speed, dt)
-
-
-fastpath.register(TransformerFollower, rollout=transformer_rollout)

@@ -25,7 +25,7 @@ model gets). Every ``Edit_`` model is judged against Edit_IDM at the same reques
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -39,6 +39,16 @@ from editfollower.windows import Normalization
 IDM_LR_MULTIPLIER = 10.0
 #: Request factors around the training median psi at which :meth:`IDMFollower.describe` reports Edit_IDM.
 DESCRIBE_FACTORS: tuple[float, ...] = (0.5, 1.0, 1.5)
+
+
+class IDMState(NamedTuple):
+    """The state of :class:`IDMFollower`: constant over the horizon (the ONNX export's state).
+
+    Attributes:
+        idm_params: the parameters in force: scalars for IDM, (B,) each for Edit_IDM.
+    """
+
+    idm_params: IDMParams
 
 
 class IDMFollower(CarFollowingModel):
@@ -74,17 +84,17 @@ class IDMFollower(CarFollowingModel):
         """One group: the raw parameters (and Edit_IDM's slopes) at ``IDM_LR_MULTIPLIER`` x ``lr``."""
         return [{"params": [p for p in (self.raw, self.slope) if p is not None], "lr": lr * IDM_LR_MULTIPLIER}]
 
-    def begin(self, history: Tensor, psi: Tensor | None) -> Any:
-        """The state is the parameters (IDMParams; (B,) each for Edit_IDM at psi (B,) raw); only a relative
+    def begin(self, history: Tensor, psi: Tensor | None) -> IDMState:
+        """The state is the parameters (:class:`IDMState`; (B,) each for Edit_IDM at psi (B,) raw); only a relative
         Edit_IDM reads the history (B, H, 4) raw, for the style it shows."""
         if not self.config.conditioned:
-            return self.params()
-        return self.params(psi, self.observed_psi(history))
+            return IDMState(self.params())
+        return IDMState(self.params(psi, self.observed_psi(history)))
 
-    def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
+    def step(self, state: IDMState, observation: Tensor) -> tuple[Tensor, IDMState]:
         """observation (B, 4) raw -> IDM acceleration (B,) [m/s^2]; the state does not change."""
         gap, v_leader, v_follower = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))
-        return idm_acceleration(gap, v_follower, v_leader, state, self.config.coolness), state
+        return idm_acceleration(gap, v_follower, v_leader, state.idm_params, self.config.coolness), state
 
     def describe(self) -> dict[str, float]:
         """Parameter name -> value [SI units], for reports.

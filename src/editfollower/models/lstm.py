@@ -6,14 +6,35 @@ head); an optional fast path (:mod:`editfollower.fastpath`) must give the number
 
 from __future__ import annotations
 
-from typing import Any
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
 
+from editfollower import fastpath
+from editfollower.fastpath.lstm import lstm_inference
 from editfollower.models.base import CarFollowingModel, ModelConfig, bounded_acceleration
 from editfollower.models.knob_branch import KnobBranch
 from editfollower.windows import Normalization
+
+
+class LSTMState(NamedTuple):
+    """The recurrent state of :class:`LSTMFollower` between two steps (the ONNX export's state, by field order).
+
+    Attributes:
+        h, c: (B, hidden) the decoder cell's state.
+        knob_h, knob_c: (B, knob_branch) the knob branch's cell state; None without a branch.
+        knob_event: (B, 1) the event's offset of the raw command from the knob branch; None without a branch.
+        psi: (B,) the raw psi the network reads (:meth:`~editfollower.models.base.CarFollowingModel.request_input`);
+            None for a baseline.
+    """
+
+    h: Tensor
+    c: Tensor
+    knob_h: Tensor | None
+    knob_c: Tensor | None
+    knob_event: Tensor | None
+    psi: Tensor | None
 
 
 def history_lstm(config: ModelConfig, n_inputs: int) -> nn.LSTM:
@@ -52,24 +73,27 @@ class LSTMFollower(CarFollowingModel):
         # the knob branch: it reads the decoder cell's state and offsets the raw command
         self.knob = KnobBranch(self.n_inputs, config.knob_branch, 1, hidden) if config.knob_branch else None
 
-    def begin(self, history: Tensor, psi: Tensor | None) -> Any:
-        """history (B, H, 4) raw, psi (B,) raw -> (h (B, hidden), c (B, hidden), the psi the network reads
-        (:meth:`request_input`)), and with a knob branch its cell's state ((B, knob_branch) x 2) and the
-        event's offset of the raw command (B, 1)."""
+    def begin(self, history: Tensor, psi: Tensor | None) -> LSTMState:
+        """history (B, H, 4) raw, psi (B,) raw -> the state before the first step (:class:`LSTMState`)."""
         psi = self.request_input(history, psi)
         h, c = encode(self.encoder, self.network_inputs(history, psi))
         if self.knob is None:
-            return h, c, psi
-        return h, c, psi, *self.knob_begin(history, psi)
+            return LSTMState(h, c, None, None, None, psi)
+        (knob_h, knob_c), knob_event = self.knob_begin(history, psi)
+        return LSTMState(h, c, knob_h, knob_c, knob_event, psi)
 
-    def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
+    def step(self, state: LSTMState, observation: Tensor) -> tuple[Tensor, LSTMState]:
         """observation (B, 4) raw -> acceleration (B,) [m/s^2] and the next state."""
-        h, c, psi, *knob = state
-        x = self.network_inputs(observation, psi)  # (B, n)
-        h, c = self.decoder(x, (h, c))
+        x = self.network_inputs(observation, state.psi)  # (B, n)
+        h, c = self.decoder(x, (state.h, state.c))
         raw = self.head(torch.cat([h, x], dim=-1))  # (B, 1)
-        if self.knob is not None:  # the branch reads the cell's new state and offsets the command
-            branch, event_offset = knob
-            offset, branch = self.knob_step(branch, observation, psi, h)
-            raw, knob = raw + event_offset + offset, [branch, event_offset]
-        return bounded_acceleration(raw.squeeze(-1)), (h, c, psi, *knob)
+        if self.knob is None:
+            return bounded_acceleration(raw.squeeze(-1)), state._replace(h=h, c=c)
+        # the branch reads the cell's new state and offsets the command
+        offset, (knob_h, knob_c) = self.knob_step((state.knob_h, state.knob_c), observation, state.psi, h)
+        raw = raw + state.knob_event + offset
+        return bounded_acceleration(raw.squeeze(-1)), state._replace(h=h, c=c, knob_h=knob_h, knob_c=knob_c)
+
+
+# the model's fast paths (editfollower.fastpath): the dependency points from the model to its accelerator
+fastpath.register(LSTMFollower, inference=lstm_inference)

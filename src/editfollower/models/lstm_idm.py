@@ -18,11 +18,13 @@ reading no psi, and the branch adds the request's offsets to the event's and eve
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
+from editfollower import fastpath
+from editfollower.fastpath.lstm_idm import lstm_idm_inference, lstm_idm_rollout
 from editfollower.models.base import CarFollowingModel, ModelConfig
 from editfollower.models.idm import IDM_LR_MULTIPLIER
 from editfollower.models.knob_branch import KnobBranch
@@ -32,6 +34,29 @@ from editfollower.types import N_STATE_FEATURES, Feature
 from editfollower.windows import Normalization
 
 N_IDM = len(IDM_BOUNDS)  # raw parameters, ordered as IDM_BOUNDS: v0, T, a, b, delta, s0
+
+
+class LSTMIDMState(NamedTuple):
+    """The recurrent state of :class:`LSTMIDMFollower` between two steps (the ONNX export's state, by field order).
+    A field a configuration does not use is None.
+
+    Attributes:
+        h, c: (B, hidden) the decoder cell's state (per step only).
+        idm_raw: (B, 6) the event's unsquashed IDM parameters, ordered as IDM_BOUNDS, knob branch offsets included,
+            which every step corrects (per step, correcting only).
+        idm_params: the IDM parameters in force, (B,) each (per event only: chosen once by ``begin``).
+        knob_h, knob_c: (B, knob_branch) the knob branch's cell state.
+        psi: (B,) the raw psi the network reads (:meth:`~editfollower.models.base.CarFollowingModel.request_input`;
+            per step, ``Edit_`` only: a per-event step reads no psi).
+    """
+
+    h: Tensor | None
+    c: Tensor | None
+    idm_raw: Tensor | None
+    idm_params: IDMParams | None
+    knob_h: Tensor | None
+    knob_c: Tensor | None
+    psi: Tensor | None
 
 
 class LSTMIDMFollower(CarFollowingModel):
@@ -94,34 +119,47 @@ class LSTMIDMFollower(CarFollowingModel):
             return raw
         return raw + self.standardize_psi(psi).unsqueeze(-1) * self.step_slope_head(h)
 
-    def begin(self, history: Tensor, psi: Tensor | None) -> Any:
-        """history (B, H, 4) raw, psi (B,) raw -> (h, c (B, hidden), the psi the network reads
-        (:meth:`request_input`), the event's raw parameters (B, 6), IDMParams of (B,) tensors in force), and with
-        a knob branch its cell's state ((B, knob_branch) x 2) last; the event's parameters then include the
-        branch's offsets."""
+    def begin(self, history: Tensor, psi: Tensor | None) -> LSTMIDMState:
+        """history (B, H, 4) raw, psi (B,) raw -> the state before the first step (:class:`LSTMIDMState`); with a
+        knob branch the event's parameters include the branch's offsets."""
         psi = self.request_input(history, psi)
         h, c = encode(self.encoder, self.network_inputs(history, psi))
         event_raw = self.raw_params(h, psi)
-        if self.knob is None:
-            return h, c, psi, event_raw, IDMParams.from_raw(event_raw)
-        knob_state, offsets = self.knob_begin(history, psi)
-        event_raw = event_raw + offsets
-        return h, c, psi, event_raw, IDMParams.from_raw(event_raw), knob_state
+        knob_h = knob_c = None
+        if self.knob is not None:
+            (knob_h, knob_c), offsets = self.knob_begin(history, psi)
+            event_raw = event_raw + offsets
+        if self.decoder is None:  # per event: the parameters are chosen, the rest is not needed
+            return LSTMIDMState(None, None, None, IDMParams.from_raw(event_raw), None, None, None)
+        idm_raw = event_raw if self.step_head is not None else None  # re-estimating from h alone: not read
+        return LSTMIDMState(h, c, idm_raw, None, knob_h, knob_c, psi)
 
-    def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
+    def step(self, state: LSTMIDMState, observation: Tensor) -> tuple[Tensor, LSTMIDMState]:
         """observation (B, 4) raw -> IDM acceleration (B,) [m/s^2] and the next state."""
-        h, c, psi, event_raw, params, *knob_state = state
+        params = state.idm_params
         if self.decoder is not None:  # per step: the cell corrects the event's parameters
-            h, c = self.decoder(self.network_inputs(observation, psi), (h, c))
-            raw = self.step_raw_params(h, psi, event_raw)
+            psi = state.psi
+            h, c = self.decoder(self.network_inputs(observation, psi), (state.h, state.c))
+            raw = self.step_raw_params(h, psi, state.idm_raw)
+            knob_h, knob_c = state.knob_h, state.knob_c
             if self.knob is not None:  # the branch reads the cell's new state and offsets the step's parameters
-                offsets, branch = self.knob_step(knob_state[0], observation, psi, h)
-                raw, knob_state = raw + offsets, [branch]
+                offsets, (knob_h, knob_c) = self.knob_step((knob_h, knob_c), observation, psi, h)
+                raw = raw + offsets
             params = IDMParams.from_raw(raw)
+            state = state._replace(h=h, c=c, knob_h=knob_h, knob_c=knob_c)
         gap, v_leader, v_follower = (observation[:, f] for f in (Feature.GAP, Feature.V_LEADER, Feature.V_FOLLOWER))
-        acceleration = idm_acceleration(gap, v_follower, v_leader, params, self.config.coolness)
-        return acceleration, (h, c, psi, event_raw, params, *knob_state)
+        return idm_acceleration(gap, v_follower, v_leader, params, self.config.coolness), state
 
     def idm_parameters(self, history: Tensor, psi: Tensor | None) -> IDMParams:
-        """The per-event IDM parameters the model picks for ``history`` (B, H, 4) and ``psi`` (B,)."""
-        return self.begin(history, psi)[4]
+        """The per-event IDM parameters the model picks for ``history`` (B, H, 4) and ``psi`` (B,) (for a per-step
+        model, those its steps correct)."""
+        state = self.begin(history, psi)
+        if state.idm_params is not None:
+            return state.idm_params
+        if state.idm_raw is not None:
+            return IDMParams.from_raw(state.idm_raw)
+        return IDMParams.from_raw(self.raw_params(state.h, state.psi))  # a re-estimating model's event heads
+
+
+# the model's fast paths (editfollower.fastpath): the dependency points from the model to its accelerator
+fastpath.register(LSTMIDMFollower, inference=lstm_idm_inference, rollout=lstm_idm_rollout)

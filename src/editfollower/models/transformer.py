@@ -6,21 +6,24 @@ the standardized ``[gap, v_leader, v_follower, dv, (psi)]`` the follower observe
 each layer keeps the keys and values of the tokens so far in a cache, so each step costs one token's attention.
 
 :meth:`DecoderLayer.forward` is the one definition of a decoder step. Where the keys and values live is the
-cache's business (:class:`KVCache` here, grown by one token per step; the ONNX export's fixed-capacity slots in
-:mod:`editfollower.export`): a cache takes one token's queries, keys and values (B, width) and returns its
-attention (B, width).
+cache's business: :class:`KVCache` (the default, grown by one token per step), :class:`SlotCache` (a fixed
+capacity, whose tensors are the ONNX export's state) or the training fast path's
+(:mod:`editfollower.fastpath.transformer`); a cache takes one token's queries, keys and values (B, width) and
+returns its attention (B, width). :class:`TransformerState` holds the caches between steps.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import NamedTuple, Protocol
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from editfollower import fastpath
+from editfollower.fastpath.transformer import transformer_rollout
 from editfollower.models.base import CarFollowingModel, ModelConfig, bounded_acceleration
 from editfollower.models.knob_branch import KnobBranch
 from editfollower.windows import Normalization
@@ -74,6 +77,91 @@ class KVCache:
 
     def attend_memory(self, q: Tensor) -> Tensor:
         return F.scaled_dot_product_attention(self.split(q), self.memory_k, self.memory_v).flatten(1)
+
+
+class SlotCache:
+    """A cache of fixed capacity C: the horizon tokens' keys and values written one slot per step, the unwritten
+    slots masked out, so that the attention is that of :class:`KVCache` to float rounding. Its tensors are plain
+    graph state (the ONNX export's); a token past the capacity has no slot, and its attention is NaN, never a
+    silently wrong command.
+
+    Attributes:
+        k, v: (B, heads, C, D / heads) the stored tokens. memory_k, memory_v: (B, heads, H, D / heads) the history's.
+        slot: (B,) int64, the slot the next token is written to (tokens stored so far).
+    """
+
+    def __init__(self, k: Tensor, v: Tensor, memory_k: Tensor, memory_v: Tensor, slot: Tensor) -> None:
+        self.k, self.v, self.memory_k, self.memory_v, self.slot = k, v, memory_k, memory_v, slot
+        self.scale = 1.0 / math.sqrt(k.shape[-1])  # scaled_dot_product_attention's default
+
+    @classmethod
+    def empty(cls, capacity: int) -> Callable[[Tensor, Tensor], SlotCache]:
+        """The cache factory of :meth:`TransformerFollower.begin` for ``capacity`` tokens after the history."""
+
+        def make(memory_k: Tensor, memory_v: Tensor) -> SlotCache:
+            # zeros from the keys themselves: a traced zeros_like of an intermediate freezes its batch size
+            zeros = (memory_k[:, :, :1] * 0.0).repeat(1, 1, capacity, 1)
+            slot = torch.zeros(memory_k.shape[0], dtype=torch.long, device=memory_k.device)
+            return cls(zeros, zeros.clone(), memory_k, memory_v, slot)
+
+        return make
+
+    @classmethod
+    def resume(cls, k: Tensor, v: Tensor, memory_k: Tensor, memory_v: Tensor, position: Tensor) -> SlotCache:
+        """The cache of a :class:`TransformerState` whose ``position`` (B,) int64 is the next token's (H + tokens
+        stored), from its tensors (as :attr:`k`, :attr:`v`, :attr:`memory_k`, :attr:`memory_v`)."""
+        return cls(k, v, memory_k, memory_v, position - memory_k.shape[2])
+
+    def tensors(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(k, v, memory_k, memory_v): the cache as :meth:`resume` takes it."""
+        return self.k, self.v, self.memory_k, self.memory_v
+
+    def split(self, x: Tensor) -> Tensor:
+        """(B, D) -> (B, heads, D / heads)."""
+        return x.unflatten(-1, (self.k.shape[1], -1))
+
+    def attend(self, q: Tensor, keys: Tensor, values: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Single-query attention: q (B, D), keys/values (B, heads, T, d), mask (B, 1, T) True where a key
+        counts -> (B, D)."""
+        scores = torch.matmul(self.split(q).unsqueeze(2), keys.transpose(-1, -2)).squeeze(2) * self.scale
+        if mask is not None:
+            scores = scores.masked_fill(~mask, -math.inf)  # (B, heads, T)
+        return torch.matmul(torch.softmax(scores, dim=-1).unsqueeze(2), values).squeeze(2).flatten(1)
+
+    def attend_self(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:
+        slots = torch.arange(self.k.shape[2], device=self.slot.device).unsqueeze(0)  # (1, C)
+        written = (slots == self.slot.unsqueeze(1))[:, None, :, None]  # (B, 1, C, 1): this token's slot
+        self.k = torch.where(written, self.split(k).unsqueeze(2), self.k)
+        self.v = torch.where(written, self.split(v).unsqueeze(2), self.v)
+        out = self.attend(q, self.k, self.v, (slots <= self.slot.unsqueeze(1))[:, None, :])  # it and the earlier
+        out = torch.where((self.slot < self.k.shape[2]).unsqueeze(1), out, math.nan)
+        self.slot = self.slot + 1
+        return out
+
+    def attend_memory(self, q: Tensor) -> Tensor:
+        return self.attend(q, self.memory_k, self.memory_v)
+
+
+class TransformerState(NamedTuple):
+    """The state of :class:`TransformerFollower` between two steps (the ONNX export's state, by field order). The
+    caches take each new token in place; a field a configuration does not use is None.
+
+    Attributes:
+        position: the next token's position, H + tokens decoded since begin: an int, or (B,) int64 (the ONNX
+            export's).
+        caches: one :class:`Cache` per decoder layer.
+        knob_h, knob_c: (B, knob_branch) the knob branch's cell state.
+        knob_event: (B, 1) the event's offset of the raw command from the knob branch.
+        psi: (B,) the raw psi the network reads (:meth:`~editfollower.models.base.CarFollowingModel.request_input`);
+            None for a baseline.
+    """
+
+    position: int | Tensor
+    caches: tuple[Cache, ...]
+    knob_h: Tensor | None
+    knob_c: Tensor | None
+    knob_event: Tensor | None
+    psi: Tensor | None
 
 
 class DecoderLayer(nn.Module):
@@ -130,37 +218,41 @@ class TransformerFollower(CarFollowingModel):
         # the knob branch: it reads the decoded token and offsets the raw command
         self.knob = KnobBranch(self.n_inputs, config.knob_branch, 1, dim) if config.knob_branch else None
 
-    def begin(self, history: Tensor, psi: Tensor | None, cache: Callable[[Tensor, Tensor], Cache] = KVCache) -> Any:
-        """Encode the history (B, H, 4) raw; the state: each layer's ``cache`` (:class:`KVCache`, or a fast
-        path's), the next token's position and the psi (B,) raw the network reads (:meth:`request_input`), and
-        with a knob branch its cell's state ((B, knob_branch) x 2) and the event's offset of the raw command
-        (B, 1) (``knob``)."""
+    def begin(
+        self, history: Tensor, psi: Tensor | None, cache: Callable[[Tensor, Tensor], Cache] = KVCache
+    ) -> TransformerState:
+        """Encode the history (B, H, 4) raw with the requests psi (B,) raw: the state before the first step, each
+        decoder layer's cache made by ``cache`` from the history's keys and values (:class:`KVCache`,
+        :meth:`SlotCache.empty`, or a fast path's)."""
         psi = self.request_input(history, psi)
         n = history.shape[1]
         x = self.embed_history(self.network_inputs(history, psi)) + self.positions[:n]
         memory = self.encoder_norm(self.encoder(x))  # (B, H, D)
-        state = {"caches": [cache(*layer.memory(memory)) for layer in self.decoder], "position": n, "psi": psi}
-        if self.knob is not None:
-            state["knob"] = self.knob_begin(history, psi)
-        return state
+        caches = tuple(cache(*layer.memory(memory)) for layer in self.decoder)
+        if self.knob is None:
+            return TransformerState(n, caches, None, None, None, psi)
+        (knob_h, knob_c), knob_event = self.knob_begin(history, psi)
+        return TransformerState(n, caches, knob_h, knob_c, knob_event, psi)
 
-    def step(self, state: Any, observation: Tensor) -> tuple[Tensor, Any]:
-        """observation (B, 4) raw -> acceleration (B,) [m/s^2]; the caches in ``state`` take the new token.
-
-        ``state["position"]`` is the new token's position: an int, or a (B,) int64 tensor (the ONNX export)."""
-        x_in = self.network_inputs(observation, state["psi"])  # (B, n)
-        position = state["position"]
+    def step(self, state: TransformerState, observation: Tensor) -> tuple[Tensor, TransformerState]:
+        """observation (B, 4) raw -> acceleration (B,) [m/s^2] and the next state; the caches take the new token."""
+        x_in = self.network_inputs(observation, state.psi)  # (B, n)
+        position = state.position
         if isinstance(position, int) and position >= MAX_POSITIONS:
             raise ValueError(f"transformer positions cover {MAX_POSITIONS} steps; the window is longer")
         x = self.embed_step(x_in) + self.positions[position]  # (B, D)
-        for layer, cache in zip(self.decoder, state["caches"], strict=True):
+        for layer, cache in zip(self.decoder, state.caches, strict=True):
             x = layer(x, cache)
         h = self.decoder_norm(x)
         raw = self.head(torch.cat([h, x_in], dim=-1))  # (B, 1)
-        if self.knob is not None:  # the branch reads the decoded token and offsets the command
-            (branch, event_offset), psi = state["knob"], state["psi"]
-            offset, branch = self.knob_step(branch, observation, psi, h)
-            raw = raw + event_offset + offset
-            state["knob"] = (branch, event_offset)
-        state["position"] = position + 1
-        return bounded_acceleration(raw.squeeze(-1)), state
+        state = state._replace(position=position + 1)
+        if self.knob is None:
+            return bounded_acceleration(raw.squeeze(-1)), state
+        # the branch reads the decoded token and offsets the command
+        offset, (knob_h, knob_c) = self.knob_step((state.knob_h, state.knob_c), observation, state.psi, h)
+        raw = raw + state.knob_event + offset
+        return bounded_acceleration(raw.squeeze(-1)), state._replace(knob_h=knob_h, knob_c=knob_c)
+
+
+# the model's fast paths (editfollower.fastpath): the dependency points from the model to its accelerator
+fastpath.register(TransformerFollower, rollout=transformer_rollout)
