@@ -182,6 +182,10 @@ def test_transformer_cache_has_a_fixed_capacity_then_gives_nan(windows, ort, tmp
     model, checkpoint = _checkpoint(config, windows, tmp_path)
     exported = export_checkpoint(checkpoint, tmp_path / "t.onnx", max_steps=STEPS)
     assert exported.metadata["max_steps"] == str(STEPS)
+    # TransformerState's fields in order: the next token's position, then each decoder layer's cache
+    layer_0 = ("key_0", "value_0", "memory_key_0", "memory_value_0")
+    assert exported.state == ("position", *layer_0, *(name.replace("0", "1") for name in layer_0))
+    assert exported.metadata["editfollower_format"] == "editfollower.onnx/2"
     history, leader = windows.history[:3], windows.leader_speed[:3, : STEPS + 2]
     psi = windows.psi["speed"][:3]
     got = _onnx_closed_loop(ort, exported, history.numpy(), leader.numpy(), psi.numpy(), windows.dt, STEPS + 2)

@@ -599,11 +599,11 @@ def test_a_non_finite_model_command_is_braked_and_the_model_begun_again(normaliz
     plain_step, calls = model.step, []
 
     def faulty(state, observation):
-        command, (h, c, psi) = plain_step(state, observation)
+        command, state = plain_step(state, observation)
         calls.append(1)
         if len(calls) == 20:  # the 20th step poisons the recurrent state
-            return command * math.nan, (h * math.nan, c * math.nan, psi)
-        return command, (h, c, psi)
+            return command * math.nan, state._replace(h=state.h * math.nan, c=state.c * math.nan)
+        return command, state
 
     model.step = faulty
     gap, v_follower, v_leader = scripted(n, 25, seed=10)
