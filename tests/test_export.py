@@ -26,7 +26,12 @@ TRAIN_CONFIG = {"hz": 10.0, "history_s": 4.0, "horizon_s": 11.0}
 CONFIGS = {
     "LSTM": ModelConfig("lstm", hidden=8),
     "Edit_LSTM": ModelConfig("lstm", conditioned=True, metric="speed", hidden=8, layers=2),
+    "LSTM_IDM-step": ModelConfig("lstm_idm", hidden=8),
     "Edit_LSTM_IDM-step": ModelConfig("lstm_idm", conditioned=True, metric="speed", hidden=8),
+    # re-estimated at every step from h (checkpoints older than the correction): no idm_raw in the state
+    "Edit_LSTM_IDM-step-reestimating": ModelConfig(
+        "lstm_idm", conditioned=True, metric="speed", hidden=8, idm_step_correction=False
+    ),
     "LSTM_IDM-event": ModelConfig("lstm_idm", hidden=8, idm_per_step=False),
     "Edit_LSTM_IDM-event": ModelConfig("lstm_idm", conditioned=True, metric="jerk", hidden=8, idm_per_step=False),
     "IDM": ModelConfig("idm"),
@@ -34,6 +39,7 @@ CONFIGS = {
     "Edit_LSTM_IDM-event-acc": ModelConfig(
         "lstm_idm", conditioned=True, metric="headway", hidden=8, idm_per_step=False, cah=True
     ),
+    "Transformer": ModelConfig("transformer", hidden=8, heads=2, decoder_layers=2),
     "Edit_Transformer": ModelConfig(
         "transformer", conditioned=True, metric="speed", hidden=8, heads=2, decoder_layers=2
     ),
@@ -136,6 +142,9 @@ def test_onnx_closed_loop_gives_torch_accelerations_at_every_step(name, windows,
     assert ("psi_input" in exported.state) == carried
     assert ("knob_h" in exported.state and "knob_c" in exported.state) == bool(config.knob_branch)
     assert ("psi" in exported.step_inputs) == (step_uses_psi and not carried)
+    assert ("idm_raw" in exported.state) == (
+        config.name == "lstm_idm" and config.idm_per_step and config.idm_step_correction
+    )
 
 
 def test_metadata_names_model_knob_rate_and_graph_io(windows, ort, tmp_path):
