@@ -41,6 +41,8 @@ IDM_BOUNDS: dict[str, tuple[float, float]] = {
     "delta": (1.0, 10.0),  # acceleration exponent [-]
     "s0": (0.1, 10.0),  # jam spacing [m]
 }
+#: Number of IDM parameters: the width of every raw parameter vector, ordered as :data:`IDM_BOUNDS`.
+N_IDM = len(IDM_BOUNDS)
 
 
 @dataclass(frozen=True)

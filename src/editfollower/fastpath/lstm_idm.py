@@ -29,13 +29,11 @@ import torch
 from torch import Tensor
 
 from editfollower.fastpath.lstm import InferenceCell, cell_weights
-from editfollower.physics import IDM_BOUNDS, IDMParams, Rollout, advance, idm_acceleration
+from editfollower.physics import IDM_BOUNDS, N_IDM, IDMParams, Rollout, advance, idm_acceleration
 from editfollower.types import N_STATE_FEATURES, Feature
 
 if TYPE_CHECKING:  # the model module registers this fast path: it imports this module, not the other way round
     from editfollower.models.lstm_idm import LSTMIDMFollower
-
-N_IDM = len(IDM_BOUNDS)  # raw parameters, rows ordered as IDM_BOUNDS
 
 
 def _widths(like: Tensor) -> Tensor:

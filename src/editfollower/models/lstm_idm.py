@@ -29,11 +29,9 @@ from editfollower.models.base import CarFollowingModel, ModelConfig
 from editfollower.models.idm import IDM_LR_MULTIPLIER
 from editfollower.models.knob_branch import KnobBranch
 from editfollower.models.lstm import encode, history_lstm
-from editfollower.physics import IDM_BOUNDS, IDM_DEFAULTS, IDMParams, idm_acceleration
+from editfollower.physics import IDM_DEFAULTS, N_IDM, IDMParams, idm_acceleration
 from editfollower.types import N_STATE_FEATURES, Feature
 from editfollower.windows import Normalization
-
-N_IDM = len(IDM_BOUNDS)  # raw parameters, ordered as IDM_BOUNDS: v0, T, a, b, delta, s0
 
 
 class LSTMIDMState(NamedTuple):
