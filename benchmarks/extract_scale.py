@@ -25,8 +25,8 @@ from pathlib import Path
 import pyarrow as pa
 from extract_highd import write_recording  # the script's folder is on sys.path when it is run as a script
 
+from editfollower.core.types import event_key
 from editfollower.data import extract_events
-from editfollower.types import event_key
 
 
 def write_recordings(folder: Path, count: int, rows: int, reuse: bool) -> list[Path]:

@@ -3,13 +3,13 @@
 - Latency: one vehicle (batch 1, plain floats in), CPU, one torch thread, safety filter on; every step timed on
   its own; the median and the 99th percentile (the 99th includes the re-begins, about 1 step in 110 for the
   models that re-begin every training horizon), next to the model's own plain ``step`` and its inference fast
-  path's step (:func:`editfollower.fastpath.inference_step`) alone: what the Follower adds is the difference
+  path's step (:func:`editfollower.core.fastpath.inference_step`) alone: what the Follower adds is the difference
   (input checks, the rolling history, re-begins, the filter).
 - Throughput: ``Follower.step`` on (N,) arrays of 1024 vehicles (an ``Edit_`` model's at psi factors 0.5 ... 1.5),
   filter included, in vehicle-steps per second from the median step, on ``--threads`` torch threads (1 by
   default; the latency is always on one).
 
-Both use the re-begins ``Follower.load`` picks for the model (:func:`~editfollower.follower.default_refresh_s`).
+Both use the re-begins ``Follower.load`` picks for the model (:func:`~editfollower.control.follower.default_refresh_s`).
 Every figure is taken with the fast paths on and off (``fastpath.disabled()``), the two alternating step by
 step so that both see the same machine load; the ratio row is plain time / fast time. Compare figures within
 one run only.
@@ -31,12 +31,12 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from editfollower import fastpath
-from editfollower.checkpoint import load_checkpoint
-from editfollower.follower import Follower, default_refresh_s, refresh_steps
+from editfollower.control.follower import Follower, default_refresh_s, refresh_steps
+from editfollower.core import fastpath
+from editfollower.data.synthetic import idm_population
+from editfollower.data.windows import Normalization, make_windows
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
-from editfollower.synthetic import idm_population
-from editfollower.windows import Normalization, make_windows
+from editfollower.models.checkpoint import load_checkpoint
 
 DEFAULT_MODELS = [
     ModelConfig("lstm_idm", conditioned=True, metric="headway"),
@@ -90,7 +90,7 @@ def alternate(calls: dict[bool, Callable[[int], object]], steps: int) -> dict[bo
 def follower_latency(model: CarFollowingModel, batch: int, steps: int) -> dict[bool, np.ndarray]:
     """(steps,) seconds of each ``Follower.step`` for ``batch`` vehicles (batch 1: plain floats in, the real-time
     call; more: (N,) arrays, an Edit_ model's vehicles at psi factors 0.5 ... 1.5), fast paths on and off, with
-    the re-begins ``Follower.load`` picks for the model (:func:`~editfollower.follower.default_refresh_s`)."""
+    the re-begins ``Follower.load`` picks for the model (:func:`~editfollower.control.follower.default_refresh_s`)."""
     gap, v_follower, v_leader = scripted_state(steps + WARMUP_STEPS)
     every = refresh_steps(default_refresh_s(model.config))
     followers = {}

@@ -1,13 +1,13 @@
 """Training speed: windows/s for every model, with and without its fast paths, on the CPU with one thread.
 
-One timed iteration is what the trainer does per batch: :func:`editfollower.train.training_loss` with
+One timed iteration is what the trainer does per batch: :func:`editfollower.training.train.training_loss` with
 ``TrainConfig``'s defaults (one batched closed-loop rollout of the 11 s horizon, 110 steps at 10 Hz), ``backward``,
 gradient-norm clipping and an Adam step. ``Edit_`` models run with the trainer's default ``extra_requests`` (the
 rollout batch is 1 + extra_requests times the window batch; windows/s counts windows, not rollouts) and, on a
 second line, with ``extra_requests=0``; baselines with 0. Windows are cut from the bundled FHWA events with a 1 s
 stride, models have the default ``ModelConfig`` sizes.
 
-Each model runs with its fast paths on (:mod:`editfollower.fastpath`) and off (``fastpath.disabled()``), the
+Each model runs with its fast paths on (:mod:`editfollower.core.fastpath`) and off (``fastpath.disabled()``), the
 two alternating iteration by iteration so that both see the same machine load; after warm-up the best (least
 disturbed) of the timed iterations is printed, and their ratio. Compare figures within one run only.
 
@@ -34,13 +34,13 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import torch
 
-from editfollower import fastpath
 from editfollower.bundled import bundled
+from editfollower.core import fastpath
 from editfollower.data import load_events
+from editfollower.data.windows import Normalization, WindowBatch, make_windows
 from editfollower.models import ModelConfig, build_model
-from editfollower.train import TrainConfig, training_loss
-from editfollower.warm_start import train_knob_only
-from editfollower.windows import Normalization, WindowBatch, make_windows
+from editfollower.training.train import TrainConfig, training_loss
+from editfollower.training.warm_start import train_knob_only
 
 MODELS = ("idm", "lstm", "lstm_idm", "transformer")
 DEFAULTS = TrainConfig()  # the trainer's settings: loss weights, extra requests, learning rate, clipping

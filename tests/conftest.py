@@ -19,9 +19,9 @@ def knob_run(tmp_path_factory):
     aggressiveness level k (tests/test_knob_synthetic.py checks that its knob orders them), trained once per
     session: (its run directory, read-only, the events, their (64,) k)."""
     from editfollower.config import RunConfig
+    from editfollower.data.synthetic import idm_population
     from editfollower.models import ModelConfig
-    from editfollower.synthetic import idm_population
-    from editfollower.train import TrainConfig, train
+    from editfollower.training.train import TrainConfig, train
 
     events, k = idm_population(64, seed=0)
     out = tmp_path_factory.mktemp("knob") / "edit_lstm_idm_headway"

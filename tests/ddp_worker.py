@@ -23,7 +23,7 @@ import torch
 
 from editfollower.config import RunConfig, WindowConfig
 from editfollower.models import ModelConfig
-from editfollower.train import TrainConfig, train
+from editfollower.training.train import TrainConfig, train
 from tests.helpers import make_event
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from editfollower.types import Event
+from editfollower.core.types import Event
 
 
 def make_event(

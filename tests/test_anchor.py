@@ -12,16 +12,23 @@ import numpy as np
 import pytest
 import torch
 
-from editfollower.checkpoint import load_checkpoint
-from editfollower.discourtesy import discourtesy, history_psi
-from editfollower.errors import EditFollowerError
+from editfollower.core.discourtesy import discourtesy, history_psi
+from editfollower.core.errors import EditFollowerError
+from editfollower.core.types import Event
+from editfollower.data.windows import MIN_CALIBRATION_PAIRS, Normalization, PsiCalibration, make_windows
+from editfollower.evaluation.metrics import sweep
 from editfollower.experiments.evaluate import evaluate_checkpoint
-from editfollower.losses import SAFETY_WEIGHT, batch_loss, masked_mse, psi_requests, request_anchor, safety_penalty
-from editfollower.metrics import sweep
 from editfollower.models import ModelConfig, build_model
-from editfollower.train import TrainConfig, train, training_loss, validation_knob
-from editfollower.types import Event
-from editfollower.windows import MIN_CALIBRATION_PAIRS, Normalization, PsiCalibration, make_windows
+from editfollower.models.checkpoint import load_checkpoint
+from editfollower.training.losses import (
+    SAFETY_WEIGHT,
+    batch_loss,
+    masked_mse,
+    psi_requests,
+    request_anchor,
+    safety_penalty,
+)
+from editfollower.training.train import TrainConfig, train, training_loss, validation_knob
 from tests.ddp_worker import tiny_config, tiny_events, tiny_run
 
 HISTORY_S, HORIZON_S = 1.0, 2.0  # [s]

@@ -13,20 +13,20 @@ import numpy as np
 import pytest
 import torch
 
-import editfollower.checkpoint as checkpoint_module
+import editfollower.models.checkpoint as checkpoint_module
 from editfollower import __version__
-from editfollower.checkpoint import (
+from editfollower.config import TrainConfig
+from editfollower.control.follower import Follower
+from editfollower.core.errors import DataError, EditFollowerError, SchemaError
+from editfollower.data.windows import Normalization, make_windows
+from editfollower.models import ModelConfig, build_model
+from editfollower.models.checkpoint import (
     checkpoint_payload,
     dataset_fingerprint,
     load_checkpoint,
     read_payload,
     save_checkpoint,
 )
-from editfollower.config import TrainConfig
-from editfollower.errors import DataError, EditFollowerError, SchemaError
-from editfollower.follower import Follower
-from editfollower.models import ModelConfig, build_model
-from editfollower.windows import Normalization, make_windows
 from tests.helpers import make_event
 
 TRAIN_CONFIG = {"epochs": 3, "lr": 1e-3, "request_range": [0.5, 1.5], "budget_minutes": None}

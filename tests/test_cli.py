@@ -7,8 +7,8 @@ import pytest
 
 from editfollower.cli import main
 from editfollower.cli_commands import parse_options
+from editfollower.core.errors import EditFollowerError
 from editfollower.data.store import read_events, read_metadata
-from editfollower.errors import EditFollowerError
 
 
 def test_extract_bundled_and_info(tmp_path, capsys):
@@ -146,10 +146,10 @@ def test_extract_checks_the_output_before_reading_the_input(tmp_path, monkeypatc
 
 
 def test_serve_warns_when_the_page_is_reachable_from_other_machines(monkeypatch, capsys):
-    import editfollower.web.app
+    import editfollower.control.web.app
 
     calls = []
-    monkeypatch.setattr(editfollower.web.app, "serve", lambda *args, **kwargs: calls.append(kwargs["host"]))
+    monkeypatch.setattr(editfollower.control.web.app, "serve", lambda *args, **kwargs: calls.append(kwargs["host"]))
     hosts = {"127.0.0.1": False, "localhost": False, "::1": False, "0.0.0.0": True, "192.168.1.5": True, "myhost": True}
     for host, warned in hosts.items():
         assert main(["serve", "--host", host]) == 0
@@ -252,11 +252,11 @@ def test_a_negative_or_non_finite_loss_weight_is_refused_before_anything_is_writ
 
 
 def test_simulate_writes_trajectories_for_each_psi(tmp_path, capsys):
-    from editfollower.checkpoint import checkpoint_payload, save_checkpoint
+    from editfollower.data.synthetic import idm_population
+    from editfollower.data.windows import Normalization, make_windows
     from editfollower.models import ModelConfig, build_model
-    from editfollower.synthetic import idm_population
-    from editfollower.train import TrainConfig
-    from editfollower.windows import Normalization, make_windows
+    from editfollower.models.checkpoint import checkpoint_payload, save_checkpoint
+    from editfollower.training.train import TrainConfig
 
     events, _ = idm_population(8, duration_s=16.0, seed=3)
     model = build_model(

@@ -23,7 +23,7 @@ from editfollower.config import (
     flag_name,
     load_run_config,
 )
-from editfollower.errors import EditFollowerError
+from editfollower.core.errors import EditFollowerError
 from editfollower.experiments.benchmark import RunSpec, resolve_spec
 from editfollower.presets import PRESET_DIR, cell_preset, load_preset, preset_names, resolve
 
@@ -302,7 +302,7 @@ def test_the_main_job_is_a_preset():
 
 
 def test_a_runs_config_toml_reads_back_through_config(tmp_path):
-    from editfollower.run_dir import write_run_config
+    from editfollower.training.run_dir import write_run_config
 
     run = resolve("lstm_idm", "headway", {"train": {"epochs": 3, "max_windows": 7}}).run
     write_run_config(tmp_path / "config.toml", run)

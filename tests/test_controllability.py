@@ -12,9 +12,17 @@ import pandas as pd
 import pytest
 import torch
 
-from editfollower.checkpoint import checkpoint_payload, save_checkpoint
+from editfollower.core.errors import DataError, EditFollowerError
+from editfollower.core.physics import (
+    IDM_DEFAULTS,
+    IDMParams,
+    Rollout,
+    idm_acceleration,
+    idm_equilibrium_gap,
+)
 from editfollower.data.split import split_events
-from editfollower.errors import DataError, EditFollowerError
+from editfollower.data.windows import Normalization, make_windows
+from editfollower.evaluation.metrics import Sweep, collision_rate, pooled_rms, sweep
 from editfollower.experiments.control_analysis import (
     SineLead,
     check_factors,
@@ -27,17 +35,9 @@ from editfollower.experiments.control_analysis import (
 )
 from editfollower.experiments.control_summary import SUMMARY_COLUMNS, read_control_summary
 from editfollower.experiments.controllability import CSV_COLUMNS, format_summary, run_controllability
-from editfollower.metrics import Sweep, collision_rate, pooled_rms, sweep
+from editfollower.experiments.plots import gaussian_kde, scott_bandwidth
 from editfollower.models import ModelConfig, build_model
-from editfollower.physics import (
-    IDM_DEFAULTS,
-    IDMParams,
-    Rollout,
-    idm_acceleration,
-    idm_equilibrium_gap,
-)
-from editfollower.plots import gaussian_kde, scott_bandwidth
-from editfollower.windows import Normalization, make_windows
+from editfollower.models.checkpoint import checkpoint_payload, save_checkpoint
 from tests.helpers import make_event
 
 FACTORS = (0.5, 0.75, 1.0, 1.25, 1.5)

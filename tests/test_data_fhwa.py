@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from editfollower.bundled import bundled
+from editfollower.core.errors import DataError, NoEventsError
 from editfollower.data import Criteria, load_events
-from editfollower.errors import DataError, NoEventsError
 
 FHWA = bundled("fhwa").path
 PAIR = FHWA / "HV" / "run-1-veh-68-pair-100.csv"  # 546 samples

@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from editfollower.core.errors import DataError
 from editfollower.data import load_events
 from editfollower.data.common import Criteria
 from editfollower.data.follownet import discover, load_unit
-from editfollower.errors import DataError
 
 
 def event(n: int, gap: float = 20.0, v_follower: float = 15.0, v_leader: float = 16.0) -> np.ndarray:

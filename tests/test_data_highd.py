@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from editfollower.core.errors import DataError, NoEventsError
 from editfollower.data import Criteria, highd, load_events
-from editfollower.errors import DataError, NoEventsError
 
 FPS = 25
 DT = 1.0 / FPS

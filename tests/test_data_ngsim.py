@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from editfollower.core.errors import DataError, NoEventsError
 from editfollower.data import load_events
 from editfollower.data.common import Criteria
 from editfollower.data.ngsim import discover, load_unit
-from editfollower.errors import DataError, NoEventsError
 
 FT = 0.3048
 BASE_MS = 1113433135300  # a Global_Time of the I-80 release, minus 100 ms per frame

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from editfollower.core.errors import DataError
+from editfollower.core.types import Event
 from editfollower.data import load_events, tfrecord, waymo_protos
-from editfollower.errors import DataError
-from editfollower.types import Event
 from tests.test_data_ngsim import Scene, pair
 from tests.test_data_ngsim import write as write_ngsim
 from tests.test_data_waymo import N_FRAMES as WAYMO_FRAMES

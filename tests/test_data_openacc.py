@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from editfollower.core.errors import DataError
 from editfollower.data import load_events
 from editfollower.data.common import Criteria
 from editfollower.data.openacc import classify, discover, fill_short_gaps, is_data_file, load_unit, read_lengths
-from editfollower.errors import DataError
 
 METADATA = [
     "Date,04,07,2019,,,,,,",

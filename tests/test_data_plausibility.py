@@ -8,6 +8,8 @@ import re
 import numpy as np
 import pytest
 
+from editfollower.core.errors import DataError
+from editfollower.core.types import Event
 from editfollower.data.plausibility import (
     ABSURD_ACCELERATION,
     DT_RANGE,
@@ -20,8 +22,6 @@ from editfollower.data.plausibility import (
     check_plausible,
     speed_along_travel,
 )
-from editfollower.errors import DataError
-from editfollower.types import Event
 from tests.helpers import make_event
 
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from editfollower.core.errors import DataError, NoEventsError
 from editfollower.data import corridor, load_events, loader_options, tfrecord, waymo, waymo_motion, waymo_protos
 from editfollower.data.common import Criteria
-from editfollower.errors import DataError, NoEventsError
 
 # ---------------------------------------------------------------------------------------------------------------
 # TFRecord framing

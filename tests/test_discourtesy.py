@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from editfollower.discourtesy import METRICS, NOISE_REFERENCE, PAPER_CLIP, discourtesy
+from editfollower.core.discourtesy import METRICS, NOISE_REFERENCE, PAPER_CLIP, discourtesy
 
 V = torch.tensor([10.0, 12.0, 11.0, 13.0], dtype=torch.float64)  # [m/s], dt = 1 s
 GAP = torch.tensor([20.0, 30.0, 22.0, 13.0], dtype=torch.float64)  # [m]
@@ -96,7 +96,7 @@ def test_gaussian_noise_reference():
 
 
 def test_smoothing_is_a_masked_centred_moving_average():
-    from editfollower.discourtesy import smooth_speed
+    from editfollower.core.discourtesy import smooth_speed
 
     line = torch.linspace(10, 20, 30, dtype=torch.float64)
     torch.testing.assert_close(smooth_speed(line, torch.ones(30, dtype=torch.bool), 5)[2:-2], line[2:-2])

@@ -17,13 +17,14 @@ import time
 import pytest
 import torch
 
-from editfollower.checkpoint import load_checkpoint
 from editfollower.cli import main
 from editfollower.config import RunConfig
+from editfollower.core.discourtesy import METRICS
+from editfollower.core.errors import EditFollowerError
 from editfollower.data.split import split_events
 from editfollower.data.store import write_events
-from editfollower.discourtesy import METRICS
-from editfollower.errors import EditFollowerError
+from editfollower.data.windows import make_windows
+from editfollower.evaluation.metrics import run, spacing_mse
 from editfollower.experiments import benchmark, claims
 from editfollower.experiments.benchmark import (
     EPOCH_SECONDS,
@@ -43,11 +44,7 @@ from editfollower.experiments.evaluate import (
 )
 from editfollower.experiments.jsonfiles import write_json
 from editfollower.experiments.records import read_results
-from editfollower.metrics import run, spacing_mse
-from editfollower.models import ModelConfig
-from editfollower.models.knob_branch import KNOB_BRANCH
-from editfollower.presets import cell_preset, resolve
-from editfollower.tables import (
+from editfollower.experiments.tables import (
     Cell,
     accuracy_table,
     best_rows,
@@ -57,8 +54,11 @@ from editfollower.tables import (
     to_latex,
     to_markdown,
 )
-from editfollower.train import TrainConfig, train
-from editfollower.windows import make_windows
+from editfollower.models import ModelConfig
+from editfollower.models.checkpoint import load_checkpoint
+from editfollower.models.knob_branch import KNOB_BRANCH
+from editfollower.presets import cell_preset, resolve
+from editfollower.training.train import TrainConfig, train
 from tests.helpers import make_event
 
 #: The benchmark's explicit settings of a quick run, and the same with a small network.

@@ -12,12 +12,12 @@ import pytest
 import torch
 
 from editfollower import __version__
-from editfollower.checkpoint import checkpoint_payload, save_checkpoint
-from editfollower.errors import DataError, EditFollowerError, MissingDependencyError, SchemaError
-from editfollower.export import begin_path_for, export_checkpoint, export_model
+from editfollower.control.export import begin_path_for, export_checkpoint, export_model
+from editfollower.core.errors import DataError, EditFollowerError, MissingDependencyError, SchemaError
+from editfollower.core.physics import ACCEL_LIMIT, reference_rollout, spacing_update
+from editfollower.data.windows import Normalization, WindowBatch, make_windows
 from editfollower.models import ModelConfig, build_model
-from editfollower.physics import ACCEL_LIMIT, reference_rollout, spacing_update
-from editfollower.windows import Normalization, WindowBatch, make_windows
+from editfollower.models.checkpoint import checkpoint_payload, save_checkpoint
 from tests.helpers import make_event
 
 STEPS = 20

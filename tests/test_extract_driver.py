@@ -12,6 +12,8 @@ import pytest
 
 from editfollower import data
 from editfollower.bundled import bundled
+from editfollower.core.errors import DataError, MissingDependencyError
+from editfollower.core.types import event_key
 from editfollower.data import (
     DATA_ERROR,
     INTERNAL_ERROR,
@@ -22,8 +24,6 @@ from editfollower.data import (
     non_data_note,
 )
 from editfollower.data import fhwa as fhwa_module
-from editfollower.errors import DataError, MissingDependencyError
-from editfollower.types import event_key
 
 FHWA = bundled("fhwa").path
 GOOD = sorted((FHWA / "HV").glob("run-1-veh-*.csv"))[:5]

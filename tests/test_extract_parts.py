@@ -14,9 +14,9 @@ import pyarrow.dataset as ds
 import pytest
 
 from editfollower.bundled import bundled
+from editfollower.core.errors import DataError
+from editfollower.core.types import event_key
 from editfollower.data import Criteria, extract_events, extract_parts, fhwa, store
-from editfollower.errors import DataError
-from editfollower.types import event_key
 
 FHWA = bundled("fhwa").path
 FILES = sorted((FHWA / "HV").glob("run-1-veh-*.csv"))[:8]

@@ -13,10 +13,7 @@ import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from editfollower import fastpath
-from editfollower.checkpoint import checkpoint_payload, save_checkpoint
-from editfollower.errors import EditFollowerError
-from editfollower.follower import (
+from editfollower.control.follower import (
     FACTOR_RANGE,
     LINEAR_PSI_SPREAD,
     MAX_GAP,
@@ -25,13 +22,16 @@ from editfollower.follower import (
     ObservationError,
     default_refresh_s,
 )
+from editfollower.control.safety import CONSTRAINTS, SafetyConfig, SafetyFilter, safe_speed
+from editfollower.core import fastpath
+from editfollower.core.errors import EditFollowerError
+from editfollower.core.physics import ACCEL_LIMIT, advance, spacing_update
+from editfollower.core.types import Feature
+from editfollower.data.synthetic import idm_population
+from editfollower.data.windows import Normalization, make_windows
 from editfollower.models import ModelConfig, build_model
+from editfollower.models.checkpoint import checkpoint_payload, save_checkpoint
 from editfollower.models.transformer import MAX_POSITIONS
-from editfollower.physics import ACCEL_LIMIT, advance, spacing_update
-from editfollower.safety import CONSTRAINTS, SafetyConfig, SafetyFilter, safe_speed
-from editfollower.synthetic import idm_population
-from editfollower.types import Feature
-from editfollower.windows import Normalization, make_windows
 
 TRAIN = {"hz": 10.0, "history_s": 4.0, "horizon_s": 11.0}
 EDIT_LSTM_IDM = ModelConfig("lstm_idm", conditioned=True, metric="headway", hidden=8)

@@ -25,14 +25,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from editfollower.bundled import bundled
-from editfollower.checkpoint import checkpoint_payload, load_checkpoint, save_checkpoint
+from editfollower.core.errors import DataError, EditFollowerError
+from editfollower.core.types import Event
 from editfollower.data import Criteria, load_events, tfrecord, waymo_protos
 from editfollower.data.plausibility import check_events
 from editfollower.data.store import events_to_table, read_events, write_events
-from editfollower.errors import DataError, EditFollowerError
+from editfollower.data.windows import Normalization, make_windows
 from editfollower.models import ModelConfig, build_model
-from editfollower.types import Event
-from editfollower.windows import Normalization, make_windows
+from editfollower.models.checkpoint import checkpoint_payload, load_checkpoint, save_checkpoint
 from tests.helpers import make_event
 from tests.test_data_follownet import event as follownet_event
 from tests.test_data_follownet import save_objects
@@ -711,7 +711,7 @@ def test_checkpoint_corrupted(tmp_path, checkpoint_bytes, operation):
 def test_checkpoint_crafted_pickle_is_refused_and_runs_nothing(tmp_path):
     marker = tmp_path / "marker"
     path = put(tmp_path, {}) / "model.pt"
-    torch.save({"format": "editfollower.checkpoint", "state_dict": RunsCode(marker)}, path)
+    torch.save({"format": "editfollower.models.checkpoint", "state_dict": RunsCode(marker)}, path)
     assert settle(lambda: load_model(path), tmp_path, "model.pt") == CLEAN
     assert not marker.exists()
     torch.load(path, weights_only=False)  # the file is live: an unrestricted load runs it

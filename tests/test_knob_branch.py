@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from editfollower import fastpath
+from editfollower.core import fastpath
+from editfollower.core.physics import rollout
+from editfollower.data.windows import Normalization, WindowBatch, make_windows
 from editfollower.models import ModelConfig, build_model
-from editfollower.physics import rollout
-from editfollower.warm_start import psi_weight_masks, warm_start
-from editfollower.windows import Normalization, WindowBatch, make_windows
+from editfollower.training.warm_start import psi_weight_masks, warm_start
 from tests.helpers import make_event
 
 ARCHITECTURES = ("lstm", "lstm_idm", "transformer")

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from editfollower.checkpoint import load_checkpoint
+from editfollower.core.stats import spearman
+from editfollower.data.labels import label_events
 from editfollower.data.split import split_events
-from editfollower.labels import label_events
-from editfollower.metrics import behaved, run, sweep
-from editfollower.stats import spearman
-from editfollower.synthetic import idm_population
-from editfollower.windows import make_windows
+from editfollower.data.synthetic import idm_population
+from editfollower.data.windows import make_windows
+from editfollower.evaluation.metrics import behaved, run, sweep
+from editfollower.models.checkpoint import load_checkpoint
 
 
 def test_population_headway_psi_follows_aggressiveness():

@@ -2,8 +2,9 @@
 
 Every module under src/editfollower is parsed with ``ast`` (nothing is imported or run), and every import it makes
 of the package becomes an arrow of the module graph: ``import x`` and ``from x import y`` at module level or inside
-a function, relative imports, and a string that names a module of the package (``importlib.import_module(
-"editfollower.fastpath.lstm")``, or a registry of module names that is imported by name later). ``from a import b``
+a function, relative imports, and a string that names a module of the package
+(``importlib.import_module("editfollower.models.fastpath.lstm")``, or a registry of module names that is imported by
+name later). ``from a import b``
 is an arrow to module ``a.b`` where ``b`` is a module, else to ``a``; a package's ``__init__`` is a module like
 any other, and importing a submodule is not counted as importing its package (Python runs the package's
 ``__init__`` first, but that is how a package works, not a dependency its code chose).
@@ -31,22 +32,17 @@ ROOT = "__init__"  # the name the map gives the package's own __init__.py (editf
 LAYERS: dict[str, tuple[str, ...]] = {
     # the package's __init__ is core: Python runs it before any module of the package, and it holds only the
     # errors, Event and __version__ that every layer reads
-    "core": (ROOT, "errors", "types", "definitions", "files", "stats", "physics", "discourtesy"),
-    "data": ("data", "windows", "labels", "synthetic", "summary"),
-    "models": ("models", "fastpath", "checkpoint", "reference"),
-    # what training selects by and the evaluation reports: the accuracy, safety and sweep figures, the knob's aims
-    "measures": ("metrics", "knob"),
-    "training": ("losses", "train", "run_dir", "warm_start", "distributed"),
-    "evaluation": ("experiments", "tables", "plots"),
-    "control": ("follower", "safety", "sim", "web", "export"),
-    "face": ("cli", "cli_commands", "pipeline", "bundled"),
+    # with the one run configuration and its presets (torch-free; the psi metrics' names live in config)
+    "core": (ROOT, "core", "config", "presets"),
+    "data": ("data",),
+    "models": ("models",),
+    # what training selects by and the experiments report: the accuracy, safety and sweep figures, the knob's aims
+    "evaluation": ("evaluation",),
+    "training": ("training",),
+    "control": ("control",),
+    "experiments": ("experiments",),
+    "face": ("cli", "cli_config", "cli_commands", "pipeline", "bundled"),
 }
-
-XFAIL = pytest.mark.xfail(
-    strict=False,
-    reason="issue 33 item 4: today's code has the cycles and upward imports listed in the failure message; the other "
-    "refactors of issue 33 remove them, then this mark goes",
-)
 
 
 @dataclass(frozen=True)
@@ -95,7 +91,10 @@ def imported_names(name: str, path: Path, tree: ast.Module) -> list[tuple[str, a
     too (a module named by a string, for importlib: :func:`arrows` keeps those naming a submodule)."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: list[tuple[str, ast.AST]] = []
+    typing_only = {id(n) for block in ast.walk(tree) if _is_type_checking(block) for n in ast.walk(block)}
     for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue  # imported for annotations only: never runs
         if isinstance(node, ast.Import):
             found += [(alias.name, node) for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -107,6 +106,16 @@ def imported_names(name: str, path: Path, tree: ast.Module) -> list[tuple[str, a
         elif isinstance(node, ast.Constant) and isinstance(node.value, str):
             found.append((node.value, node))
     return found
+
+
+def _is_type_checking(node: ast.AST) -> bool:
+    """An ``if TYPE_CHECKING:`` (or ``typing.TYPE_CHECKING``) block, whose imports never run."""
+    if not isinstance(node, ast.If):
+        return False
+    test = node.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
 
 
 def arrows(root: Path = SRC, package: str = PACKAGE) -> list[Arrow]:
@@ -260,13 +269,11 @@ def test_every_module_has_a_layer():
     assert not missing, f"modules with no layer: add their name or a prefix to LAYERS in {__file__}: {missing}"
 
 
-@XFAIL
 def test_no_import_cycle():
     found = circles(list(package_arrows()))
     assert not found, f"{len(found)} import circle(s):\n" + "\n".join(describe(*circle) for circle in found)
 
 
-@XFAIL
 def test_no_import_runs_up_the_layers():
     found = upward(list(package_arrows()))
     order = " < ".join(LAYERS)

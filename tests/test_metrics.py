@@ -10,9 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from editfollower import names
-from editfollower.experiments import evaluate
-from editfollower.metrics import (
+from editfollower.control.sim.simulate import WARMUP_S
+from editfollower.control.web.engine import Explorer, Trace
+from editfollower.control.web.engine import min_ttc as page_min_ttc
+from editfollower.core import names
+from editfollower.core.physics import Rollout, mean_square_jerk
+from editfollower.data.windows import WindowBatch
+from editfollower.evaluation.metrics import (
     TTC_CAP,
     min_ttc,
     pooled_rms,
@@ -20,13 +24,9 @@ from editfollower.metrics import (
     time_to_collision,
     window_rms_jerk,
 )
+from editfollower.experiments import evaluate
+from editfollower.experiments.tables import ACCURACY_COLUMNS, ARCHITECTURES, SAFETY_COLUMNS
 from editfollower.models import MODELS, ModelConfig
-from editfollower.physics import Rollout, mean_square_jerk
-from editfollower.sim.simulate import WARMUP_S
-from editfollower.tables import ACCURACY_COLUMNS, ARCHITECTURES, SAFETY_COLUMNS
-from editfollower.web.engine import Explorer, Trace
-from editfollower.web.engine import min_ttc as page_min_ttc
-from editfollower.windows import WindowBatch
 
 
 def _windows(mask: torch.Tensor, leader: torch.Tensor, dt: float = 0.1) -> WindowBatch:
@@ -103,7 +103,10 @@ def test_the_page_warms_up_as_the_simulator_does() -> None:
 @pytest.mark.parametrize(
     ("module", "forbidden"),
     [
-        ("editfollower.follower", "editfollower.losses"),  # the controller does not reach into training
+        (
+            "editfollower.control.follower",
+            "editfollower.training.losses",
+        ),  # the controller does not reach into training
         ("editfollower.experiments.report", "torch"),  # the report of a finished run reads records only
     ],
 )

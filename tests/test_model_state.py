@@ -5,20 +5,18 @@ on the models."""
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import pytest
 import torch
 
-from editfollower import fastpath
+from editfollower.core import fastpath
+from editfollower.core.physics import IDMParams
+from editfollower.data.windows import Normalization, WindowBatch, make_windows
 from editfollower.models import ModelConfig, build_model
 from editfollower.models.idm import IDMState
 from editfollower.models.lstm import LSTMFollower, LSTMState
 from editfollower.models.lstm_idm import LSTMIDMFollower, LSTMIDMState
 from editfollower.models.transformer import KVCache, SlotCache, TransformerFollower, TransformerState
-from editfollower.physics import IDMParams
-from editfollower.windows import Normalization, WindowBatch, make_windows
 from tests.helpers import make_event
 
 B, HIDDEN, KNOB = 3, 8, 4
@@ -162,11 +160,15 @@ def test_fast_paths_are_registered_by_the_model_modules_and_never_import_a_model
     for cls in (LSTMFollower, LSTMIDMFollower, TransformerFollower):
         with fastpath.enabled():
             assert fastpath.find(object.__new__(cls)) is not None, cls
-    code = (
-        "import sys, editfollower.fastpath.lstm, editfollower.fastpath.lstm_idm, editfollower.fastpath.transformer; "
-        "assert not [m for m in sys.modules if m.startswith('editfollower.models')], sorted(sys.modules)"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    from tests.test_layers import package_arrows
+
+    into_models = [
+        str(a)
+        for a in package_arrows()
+        if a.source.startswith("models.fastpath") and a.target.startswith("models")
+        if not a.target.startswith("models.fastpath")
+    ]
+    assert not into_models, into_models
 
 
 def test_the_slot_cache_position_resumes_its_slot():

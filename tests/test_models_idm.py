@@ -9,15 +9,15 @@ from __future__ import annotations
 import pytest
 import torch
 
-from editfollower.checkpoint import checkpoint_payload, dataset_fingerprint, load_checkpoint, save_checkpoint
 from editfollower.config import RunConfig
-from editfollower.discourtesy import METRICS
+from editfollower.core.discourtesy import METRICS
+from editfollower.core.physics import IDM_BOUNDS, IDM_DEFAULTS
+from editfollower.data.synthetic import idm_population
+from editfollower.data.windows import Normalization, make_windows
 from editfollower.models import ModelConfig, build_model
+from editfollower.models.checkpoint import checkpoint_payload, dataset_fingerprint, load_checkpoint, save_checkpoint
 from editfollower.models.idm import DESCRIBE_FACTORS, IDM_LR_MULTIPLIER, IDMFollower
-from editfollower.physics import IDM_BOUNDS, IDM_DEFAULTS
-from editfollower.synthetic import idm_population
-from editfollower.train import TrainConfig, train, training_loss
-from editfollower.windows import Normalization, make_windows
+from editfollower.training.train import TrainConfig, train, training_loss
 
 
 @pytest.fixture(scope="module")

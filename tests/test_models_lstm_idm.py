@@ -6,12 +6,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from editfollower import fastpath
-from editfollower.checkpoint import checkpoint_payload, load_checkpoint, save_checkpoint
+from editfollower.core import fastpath
+from editfollower.core.physics import reference_rollout, rollout
+from editfollower.data.windows import Normalization, WindowBatch, make_windows
 from editfollower.models import ModelConfig, build_model
-from editfollower.physics import reference_rollout, rollout
-from editfollower.warm_start import warm_start
-from editfollower.windows import Normalization, WindowBatch, make_windows
+from editfollower.models.checkpoint import checkpoint_payload, load_checkpoint, save_checkpoint
+from editfollower.training.warm_start import warm_start
 from tests.helpers import make_event
 
 

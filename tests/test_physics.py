@@ -7,8 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from editfollower.models.base import ModelConfig
-from editfollower.physics import (
+from editfollower.core.physics import (
     ACCEL_LIMIT,
     COOLNESS,
     EQUILIBRIUM_SPEED_RATIO_MAX,
@@ -22,6 +21,7 @@ from editfollower.physics import (
     rollout,
     spacing_update,
 )
+from editfollower.models.base import ModelConfig
 
 PARAMS = {"v0": 30.0, "T": 1.5, "a": 1.0, "b": 1.5, "delta": 4.0, "s0": 2.0}
 

@@ -1,9 +1,9 @@
 """The fast paths give the numbers of the plain modules, and the switch turns them off.
 
-Fast paths (:mod:`editfollower.fastpath`): the forward-only inference steps of ``lstm`` and per-step
-``lstm_idm``, which :func:`~editfollower.physics.rollout` runs without gradients, and the training rollouts of
+Fast paths (:mod:`editfollower.core.fastpath`): the forward-only inference steps of ``lstm`` and per-step
+``lstm_idm``, which :func:`~editfollower.core.physics.rollout` runs without gradients, and the training rollouts of
 per-step ``lstm_idm`` and the ``transformer``, which it runs with them. Reference:
-:func:`~editfollower.physics.reference_rollout` driving the plain models (nn.LSTM, nn.LSTMCell, the IDM). Compared
+:func:`~editfollower.core.physics.reference_rollout` driving the plain models (nn.LSTM, nn.LSTMCell, the IDM). Compared
 in float64 (where only rounding can differ) and in float32 at the default sizes; where the IDM's guards act
 (closing in below the gap floor, stops, the clamps, the speed-ratio cap). The plain closed loop itself,
 gradients included, is compared with the reference for every model.
@@ -16,15 +16,15 @@ import dataclasses
 import pytest
 import torch
 
-from editfollower import fastpath
-from editfollower.definitions import GAP_FLOOR
-from editfollower.fastpath import lstm_idm as fast_lstm_idm
-from editfollower.fastpath.lstm import LSTMInference
-from editfollower.fastpath.lstm_idm import LSTMIDMInference
+from editfollower.core import fastpath
+from editfollower.core.definitions import GAP_FLOOR
+from editfollower.core.physics import ACCEL_LIMIT, MAX_SPEED_RATIO, IDMParams, Rollout, reference_rollout, rollout
+from editfollower.data.windows import Normalization, WindowBatch, make_windows
 from editfollower.models import ModelConfig, build_model
+from editfollower.models.fastpath import lstm_idm as fast_lstm_idm
+from editfollower.models.fastpath.lstm import LSTMInference
+from editfollower.models.fastpath.lstm_idm import LSTMIDMInference
 from editfollower.models.lstm import LSTMFollower
-from editfollower.physics import ACCEL_LIMIT, MAX_SPEED_RATIO, IDMParams, Rollout, reference_rollout, rollout
-from editfollower.windows import Normalization, WindowBatch, make_windows
 from tests.helpers import make_event
 
 MODELS = ("idm", "lstm", "lstm_idm", "transformer")
@@ -260,7 +260,7 @@ def test_the_switch_turns_every_fast_path_off(windows, monkeypatch):
 
 
 def test_a_registered_training_rollout_runs_with_gradients_unless_switched_off(windows):
-    """The training kind: :func:`~editfollower.physics.rollout` hands a registered class's rollout over (with
+    """The training kind: :func:`~editfollower.core.physics.rollout` hands a registered class's rollout over (with
     gradients only), takes the plain loop where it declines or the switch is off."""
 
     class Accelerated(LSTMFollower):
@@ -291,7 +291,7 @@ def test_a_registered_training_rollout_runs_with_gradients_unless_switched_off(w
 def test_transformer_training_cache_equals_the_plain_cache_float64(conditioned, windows, monkeypatch):
     """The Transformer's training fast path (preallocated cache, hand-written attention backward) runs under
     rollout with gradients and gives the plain KVCache's outputs and gradients; switched off, the plain cache."""
-    from editfollower.fastpath import transformer as fast_transformer
+    from editfollower.models.fastpath import transformer as fast_transformer
 
     model = _model("transformer", conditioned, windows, torch.float64, hidden=8, heads=2)
     caches = _count_made(monkeypatch, fast_transformer.TrainingCache)
@@ -312,7 +312,7 @@ def test_transformer_training_cache_trains_a_frozen_network_s_knob_branch_and_fr
     (before, the saved queries' graph held its cache in a cycle: about 0.17 GB a batch)."""
     import gc
 
-    from editfollower.fastpath import transformer as fast_transformer
+    from editfollower.models.fastpath import transformer as fast_transformer
 
     model = _model("transformer", "relative", windows, torch.float64, hidden=8, heads=2, knob_branch=4)
     for name, p in model.named_parameters():

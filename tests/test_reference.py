@@ -7,14 +7,14 @@ import json
 
 import pytest
 
-from editfollower import reference
 from editfollower.bundled import bundled
-from editfollower.checkpoint import dataset_fingerprint, load_checkpoint
 from editfollower.cli import main
+from editfollower.control.follower import Follower
+from editfollower.control.web.engine import find_checkpoints
+from editfollower.core.errors import DataError
 from editfollower.data import load_events
-from editfollower.errors import DataError
-from editfollower.follower import Follower
-from editfollower.web.engine import find_checkpoints
+from editfollower.models import reference
+from editfollower.models.checkpoint import dataset_fingerprint, load_checkpoint
 
 
 def test_the_default_is_the_headway_knob_and_every_model_is_what_its_index_says():

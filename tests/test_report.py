@@ -21,11 +21,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from editfollower import __version__
-from editfollower.errors import DataError
+from editfollower.core.errors import DataError
 from editfollower.experiments.records import Results, write_results
 from editfollower.experiments.report import build_report, figure_caption
 from editfollower.experiments.report_render import table_html, text_table_html
-from editfollower.tables import (
+from editfollower.experiments.tables import (
     Block,
     Cell,
     Column,

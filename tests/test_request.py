@@ -12,9 +12,9 @@ import torch
 
 from editfollower.cli import build_parser
 from editfollower.cli_config import settings_from_args
+from editfollower.data.windows import Normalization, make_windows
 from editfollower.models import ModelConfig, build_model
 from editfollower.models.base import DEFAULT_REQUEST
-from editfollower.windows import Normalization, make_windows
 from tests.ddp_worker import tiny_events
 
 ARCHITECTURES = {

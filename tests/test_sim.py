@@ -10,19 +10,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-import editfollower.sim.simulate as simulate_module
-from editfollower.checkpoint import checkpoint_payload, load_checkpoint, save_checkpoint
+import editfollower.control.sim.simulate as simulate_module
 from editfollower.config import RunConfig
-from editfollower.data.store import write_events
-from editfollower.definitions import MIN_SPEED_FOR_TIME_GAP
-from editfollower.discourtesy import discourtesy
-from editfollower.errors import EditFollowerError
-from editfollower.follower import MAX_GAP, MAX_SPEED, Follower
-from editfollower.metrics import time_gaps
-from editfollower.models import ModelConfig, build_model
-from editfollower.physics import Rollout, advance
-from editfollower.safety import SafetyConfig
-from editfollower.sim.profiles import (
+from editfollower.control.follower import MAX_GAP, MAX_SPEED, Follower
+from editfollower.control.safety import SafetyConfig
+from editfollower.control.sim.profiles import (
     LeadProfile,
     cut_in,
     emergency_brake,
@@ -32,7 +24,7 @@ from editfollower.sim.profiles import (
     sine,
     stop_and_go,
 )
-from editfollower.sim.simulate import (
+from editfollower.control.sim.simulate import (
     MAX_PLATOON,
     MAX_VEHICLES,
     amplification,
@@ -40,11 +32,19 @@ from editfollower.sim.simulate import (
     simulate,
     string_stability,
 )
-from editfollower.sim.simulate_output import simulate_command, summarize
-from editfollower.synthetic import idm_population
-from editfollower.train import TrainConfig, train
-from editfollower.web.engine import trace_summary, traces_of
-from editfollower.windows import Normalization, WindowBatch, make_windows
+from editfollower.control.sim.simulate_output import simulate_command, summarize
+from editfollower.control.web.engine import trace_summary, traces_of
+from editfollower.core.definitions import MIN_SPEED_FOR_TIME_GAP
+from editfollower.core.discourtesy import discourtesy
+from editfollower.core.errors import EditFollowerError
+from editfollower.core.physics import Rollout, advance
+from editfollower.data.store import write_events
+from editfollower.data.synthetic import idm_population
+from editfollower.data.windows import Normalization, WindowBatch, make_windows
+from editfollower.evaluation.metrics import time_gaps
+from editfollower.models import ModelConfig, build_model
+from editfollower.models.checkpoint import checkpoint_payload, load_checkpoint, save_checkpoint
+from editfollower.training.train import TrainConfig, train
 from tests.helpers import make_event
 
 FACTORS = (0.5, 0.75, 1.0, 1.25, 1.5)
@@ -307,7 +307,7 @@ def test_a_follower_left_beyond_its_range_observes_the_largest_gap(untrained):
 
 
 def test_the_simulator_the_page_and_the_metrics_report_the_same_time_gaps(untrained):
-    """One time gap (editfollower.definitions): a run that slows through 1 m/s to a stop and back has the same
+    """One time gap (editfollower.core.definitions): a run that slows through 1 m/s to a stop and back has the same
     time gaps in the simulator's rows and summary, the page's trace and summary and the evaluation metrics, and
     the headway psi averages the inverse over the same samples."""
     result = simulate(Follower.load(untrained["IDM"]), stop_and_go(DT, duration_s=60.0), warmup_s=10.0)

@@ -6,10 +6,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from editfollower.core.errors import DataError, SchemaError
+from editfollower.core.types import event_key
 from editfollower.data import store
 from editfollower.data.split import FRACTIONS, SPLITS, assign_splits, split_events
-from editfollower.errors import DataError, SchemaError
-from editfollower.types import event_key
 from tests.helpers import make_event
 
 
@@ -113,7 +113,7 @@ def test_bad_fractions():
 def test_atomic_write_gives_a_normal_file_mode(tmp_path):
     import os
 
-    from editfollower.files import atomic_write
+    from editfollower.core.files import atomic_write
 
     old = os.umask(0o022)
     try:

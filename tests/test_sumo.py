@@ -16,12 +16,8 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from editfollower.checkpoint import checkpoint_payload, save_checkpoint
-from editfollower.definitions import MIN_SPEED_FOR_TIME_GAP
-from editfollower.errors import EditFollowerError, MissingDependencyError
-from editfollower.follower import Follower
-from editfollower.models import ModelConfig, build_model
-from editfollower.sim.sumo import (
+from editfollower.control.follower import Follower
+from editfollower.control.sim.sumo import (
     PARQUET_SCHEMA,
     SCENARIOS,
     HighwayScenario,
@@ -36,10 +32,14 @@ from editfollower.sim.sumo import (
     speed_matrix,
     sumo_available,
 )
-from editfollower.sim.sumo import backend as backend_module
-from editfollower.sim.sumo.scenario import SCENARIO_TYPES, routes_xml
-from editfollower.synthetic import idm_population
-from editfollower.windows import Normalization, make_windows
+from editfollower.control.sim.sumo import backend as backend_module
+from editfollower.control.sim.sumo.scenario import SCENARIO_TYPES, routes_xml
+from editfollower.core.definitions import MIN_SPEED_FOR_TIME_GAP
+from editfollower.core.errors import EditFollowerError, MissingDependencyError
+from editfollower.data.synthetic import idm_population
+from editfollower.data.windows import Normalization, make_windows
+from editfollower.models import ModelConfig, build_model
+from editfollower.models.checkpoint import checkpoint_payload, save_checkpoint
 
 SUMO_MISSING = sumo_available()
 needs_sumo = pytest.mark.skipif(SUMO_MISSING is not None, reason=f"SUMO cannot be imported: {SUMO_MISSING}")

@@ -10,7 +10,7 @@ import math
 
 import pytest
 
-from editfollower.tables import (
+from editfollower.experiments.tables import (
     EQUAL_REQUEST_COLUMNS,
     accuracy_table,
     benchmark_tables,

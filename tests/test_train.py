@@ -18,12 +18,16 @@ import pytest
 import torch
 import torch.distributed as dist
 
-from editfollower.checkpoint import dataset_fingerprint, load_checkpoint, read_payload
 from editfollower.config import load_run_config
-from editfollower.distributed import shard
-from editfollower.errors import EditFollowerError
-from editfollower.knob import comfort_gap, knob_shortfall
-from editfollower.losses import (
+from editfollower.core.errors import EditFollowerError
+from editfollower.core.physics import IDMParams, Rollout, idm_acceleration, mean_square_jerk, rollout
+from editfollower.data.windows import Normalization, WindowBatch, make_windows
+from editfollower.evaluation.knob import comfort_gap, knob_shortfall
+from editfollower.models import MODELS, ModelConfig, build_model
+from editfollower.models.checkpoint import dataset_fingerprint, load_checkpoint, read_payload
+from editfollower.presets import read_toml
+from editfollower.training.distributed import shard
+from editfollower.training.losses import (
     LossTerms,
     batch_loss,
     direction_hinge,
@@ -34,12 +38,8 @@ from editfollower.losses import (
     psi_requests,
     request_anchor,
 )
-from editfollower.models import MODELS, ModelConfig, build_model
-from editfollower.physics import IDMParams, Rollout, idm_acceleration, mean_square_jerk, rollout
-from editfollower.presets import read_toml
-from editfollower.run_dir import CONFIG_FILE, RUN_FILES
-from editfollower.train import SHORTFALL_WEIGHT, TrainConfig, resolve_device, train
-from editfollower.windows import Normalization, WindowBatch, make_windows
+from editfollower.training.run_dir import CONFIG_FILE, RUN_FILES
+from editfollower.training.train import SHORTFALL_WEIGHT, TrainConfig, resolve_device, train
 from tests.ddp_worker import tiny_config, tiny_events, tiny_model, tiny_run
 from tests.helpers import make_event
 
@@ -267,7 +267,7 @@ def test_budget_is_kept_across_resumes(events, tmp_path):
 
 def test_early_stopping_after_patience(events, tmp_path, monkeypatch):
     # a validation loss that never improves after epoch 1 stops the run after `patience` more epochs
-    import editfollower.train as train_module
+    import editfollower.training.train as train_module
 
     real = train_module._loss_sums
     calls = []
@@ -286,7 +286,7 @@ def test_early_stopping_after_patience(events, tmp_path, monkeypatch):
 
 
 def test_a_nan_loss_stops_with_a_clear_error_and_writes_nothing(events, tmp_path, monkeypatch):
-    import editfollower.train as train_module
+    import editfollower.training.train as train_module
 
     def nan_loss(*args, **kwargs) -> LossTerms:
         terms = batch_loss(*args, **kwargs)

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from editfollower.run_dir import LOG_COLUMNS, aims_reached, read_log, write_log
-from editfollower.tables import to_markdown, training_table
+from editfollower.experiments.tables import to_markdown, training_table
+from editfollower.training.run_dir import LOG_COLUMNS, aims_reached, read_log, write_log
 
 NAN = math.nan
 

@@ -1,4 +1,5 @@
-"""The verdict that opens the report: which knobs work (judged by editfollower.knob alone), accuracy against IDM,
+"""The verdict that opens the report: which knobs work (judged by editfollower.evaluation.knob alone), accuracy against
+IDM,
 the cost of the knob at factor 1, comfort and safety against the product aims, and the checkpoint for the ACC."""
 
 from __future__ import annotations
@@ -10,16 +11,16 @@ from pathlib import Path
 
 import pytest
 
-from editfollower.experiments.records import Results, write_results
-from editfollower.experiments.report import build_report
-from editfollower.experiments.verdict import verdict
-from editfollower.knob import (
+from editfollower.evaluation.knob import (
     COMFORT_JERK_RATIO_MAX,
     COMFORT_RMS_JERK_MAX,
     FACTOR_ONE_COST_MAX,
     comfort_excess,
     comfort_gap,
 )
+from editfollower.experiments.records import Results, write_results
+from editfollower.experiments.report import build_report
+from editfollower.experiments.verdict import verdict
 
 #: Sweep figures of a knob that meets every aim (headway included).
 GOOD = {

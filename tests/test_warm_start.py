@@ -8,13 +8,13 @@ import dataclasses
 import pytest
 import torch
 
-from editfollower.checkpoint import load_checkpoint, read_payload
-from editfollower.errors import EditFollowerError
-from editfollower.metrics import baseline_rms_jerk
+from editfollower.core.errors import EditFollowerError
+from editfollower.data.windows import Normalization, make_windows
+from editfollower.evaluation.metrics import baseline_rms_jerk
 from editfollower.models import CarFollowingModel, ModelConfig, build_model
-from editfollower.train import TrainConfig, prepare_windows, train
-from editfollower.warm_start import psi_weight_masks, warm_start
-from editfollower.windows import Normalization, make_windows
+from editfollower.models.checkpoint import load_checkpoint, read_payload
+from editfollower.training.train import TrainConfig, prepare_windows, train
+from editfollower.training.warm_start import psi_weight_masks, warm_start
 from tests.ddp_worker import TINY_WINDOWS, tiny_config, tiny_events, tiny_model, tiny_run
 
 ARCHITECTURES = [

@@ -16,13 +16,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from editfollower.checkpoint import checkpoint_payload, save_checkpoint
-from editfollower.data.store import read_events, write_events
-from editfollower.errors import EditFollowerError
-from editfollower.follower import Follower
-from editfollower.models import ModelConfig, build_model
-from editfollower.sim.simulate import simulate
-from editfollower.web.engine import (
+from editfollower.control.follower import Follower
+from editfollower.control.sim.simulate import simulate
+from editfollower.control.web.engine import (
     SYNTHETIC_SCENARIOS,
     WARMUP_S,
     Explorer,
@@ -36,7 +32,11 @@ from editfollower.web.engine import (
     min_ttc,
     trace_summary,
 )
-from editfollower.windows import Normalization, make_windows
+from editfollower.core.errors import EditFollowerError
+from editfollower.data.store import read_events, write_events
+from editfollower.data.windows import Normalization, make_windows
+from editfollower.models import ModelConfig, build_model
+from editfollower.models.checkpoint import checkpoint_payload, save_checkpoint
 from tests.browser import headless_chromium, network_urls
 
 # slider move to redrawn plot: the aim is 300 ms (measured and printed); the test only fails far beyond it, so a
@@ -302,7 +302,7 @@ def test_page_in_headless_chromium(project: Path, driver, tmp_path: Path) -> Non
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
 
-    from editfollower.web import RunningServer, create_app
+    from editfollower.control.web import RunningServer, create_app
 
     good, _, _ = _paths(project)
     follower = Follower.load(good)
@@ -431,7 +431,7 @@ def test_page_in_headless_chromium(project: Path, driver, tmp_path: Path) -> Non
 def test_bad_store_and_checkpoint_leave_a_message(project: Path, driver, tmp_path: Path) -> None:
     from selenium.webdriver.common.by import By
 
-    from editfollower.web import RunningServer, create_app
+    from editfollower.control.web import RunningServer, create_app
 
     _, _, broken = _paths(project)
     app = create_app([broken], project / "empty.parquet")

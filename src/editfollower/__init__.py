@@ -1,7 +1,7 @@
 """editfollower: tunable, data-driven car-following models with a discourtesy knob (EditFollower)."""
 
-from editfollower.errors import DataError, EditFollowerError, NoEventsError, SchemaError
-from editfollower.types import Event
+from editfollower.core.errors import DataError, EditFollowerError, NoEventsError, SchemaError
+from editfollower.core.types import Event
 
 __version__ = "0.1.0"
 

@@ -30,7 +30,7 @@ from editfollower.cli_commands import (
     cmd_train,
 )
 from editfollower.cli_config import add_config_flags
-from editfollower.errors import EditFollowerError
+from editfollower.core.errors import EditFollowerError
 from editfollower.presets import load_preset
 
 CHECKPOINT_HELP = "a trained checkpoint (model.pt), or a shipped model's name: default (the headway ACC knob)"

@@ -2,7 +2,7 @@
 
 Each ``cmd_<verb>(args)`` takes the namespace that :func:`editfollower.cli.build_parser` parses and returns the
 exit status; :func:`editfollower.cli.main` dispatches to it and turns an
-:class:`~editfollower.errors.EditFollowerError` into one line on stderr and status 2. The library is imported
+:class:`~editfollower.core.errors.EditFollowerError` into one line on stderr and status 2. The library is imported
 inside each verb, so that a verb loads only what it uses.
 """
 
@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from editfollower.errors import EditFollowerError
+from editfollower.core.errors import EditFollowerError
 
 #: ``extract``'s exit status when files were skipped (0: none; 2: an error stopped it)
 EXIT_SKIPPED = 3
@@ -150,7 +150,7 @@ def cmd_extract(args: argparse.Namespace) -> int:
 def cmd_info(args: argparse.Namespace) -> int:
     """Print and plot a summary of an event store."""
     from editfollower.data.store import read_events
-    from editfollower.summary import format_summary, plot_summary, summarize
+    from editfollower.data.summary import format_summary, plot_summary, summarize
 
     events = read_events(args.events)
     summary = summarize(events, seed=args.seed)
@@ -164,7 +164,7 @@ def cmd_info(args: argparse.Namespace) -> int:
             "splits": summary.splits.reset_index().to_dict(orient="records"),
             "psi": summary.psi.reset_index().to_dict(orient="records"),
         }
-        from editfollower.files import atomic_write
+        from editfollower.core.files import atomic_write
 
         atomic_write(args.json, lambda tmp: tmp.write_text(json.dumps(tables, indent=2, default=float)))
     print(f"\nfigure: {png}")
@@ -203,7 +203,7 @@ def _factors(text: str, flag: str = "--factors") -> tuple[float, ...]:
 def cmd_controllability(args: argparse.Namespace) -> int:
     """Scale every test event's psi by each factor, generate, measure; numbers and figures into --out."""
     from editfollower.experiments.controllability import format_summary, run_controllability
-    from editfollower.reference import resolve
+    from editfollower.models.reference import resolve
 
     factors = _factors(args.factors)
     checkpoints = [resolve(c) for c in args.checkpoint]  # a shipped model's name ("default") is its file
@@ -218,9 +218,9 @@ def cmd_controllability(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """A checkpoint as the ACC behind a lead profile, at several psi; trajectories and plots into --out."""
-    from editfollower.checkpoint import load_checkpoint
-    from editfollower.sim.simulate import check_fleet
-    from editfollower.sim.simulate_output import format_summary, simulate_command
+    from editfollower.control.sim.simulate import check_fleet
+    from editfollower.control.sim.simulate_output import format_summary, simulate_command
+    from editfollower.models.checkpoint import load_checkpoint
 
     check_fleet(len(_factors(args.psi, "--psi")) if args.psi else 3, args.platoon)  # before any work
     conditioned = load_checkpoint(args.checkpoint).config.conditioned  # a bad checkpoint fails here, clearly
@@ -242,7 +242,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_sumo(args: argparse.Namespace) -> int:
     """The checkpoint's Follower drives vehicles in SUMO; compared with SUMO's IDM and ACC on the same scenario."""
-    from editfollower.sim.sumo import format_summary, run_sumo
+    from editfollower.control.sim.sumo import format_summary, run_sumo
 
     factors = _factors(args.psi) if args.psi else None
     result = run_sumo(
@@ -263,7 +263,7 @@ def cmd_sumo(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """The interactive ACC tuning page on this machine ([web] extra)."""
-    from editfollower.web import serve
+    from editfollower.control.web import serve
 
     if not _is_loopback(args.host):
         warning = f"--host {args.host} is not a loopback address: anyone who can reach this machine on port"
@@ -286,7 +286,7 @@ def _is_loopback(host: str) -> bool:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """The one-step policy of a checkpoint, with its state as inputs and outputs, as ONNX ([export] extra)."""
-    from editfollower.export import export_checkpoint
+    from editfollower.control.export import export_checkpoint
 
     result = export_checkpoint(args.checkpoint, args.output, max_steps=args.max_steps)
     print(f"step graph:  {result.step_path}\nbegin graph: {result.begin_path}")
@@ -381,7 +381,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _train_and_say(run: Any, events: list, out: Path, resume: bool, quiet: bool) -> None:
     """Train ``run`` into ``out`` and print what was kept."""
-    from editfollower.train import train
+    from editfollower.training.train import train
 
     result = train(run, events, out, resume=resume, progress=not quiet)
     knob = ""
@@ -399,9 +399,9 @@ def _train_and_say(run: Any, events: list, out: Path, resume: bool, quiet: bool)
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Evaluate a checkpoint on a split of an event store; print the report, optionally write JSON."""
-    from editfollower.checkpoint import load_checkpoint
     from editfollower.experiments.evaluate import EVAL_SPLITS, evaluate_checkpoint, format_evaluation
     from editfollower.experiments.jsonfiles import write_json
+    from editfollower.models.checkpoint import load_checkpoint
 
     if args.split not in EVAL_SPLITS:
         raise EditFollowerError(f"unknown split {args.split!r}; splits: {', '.join(EVAL_SPLITS)}")

@@ -23,16 +23,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from editfollower.errors import EditFollowerError
-from editfollower.names import display_name
+from editfollower.core.errors import EditFollowerError
+from editfollower.core.names import display_name
 
-#: The psi metrics, in table order (:func:`editfollower.discourtesy.discourtesy` computes them).
+#: The psi metrics, in table order (:func:`editfollower.core.discourtesy.discourtesy` computes them).
 METRICS: tuple[str, ...] = ("speed", "acceleration", "jerk", "headway")
-#: The psi options of :func:`editfollower.discourtesy.discourtesy`.
+#: The psi options of :func:`editfollower.core.discourtesy.discourtesy`.
 MODES: tuple[str, ...] = ("magnitude", "paper")
-#: What an ``Edit_`` model's requests are factors of (:func:`editfollower.losses.request_anchor`).
+#: What an ``Edit_`` model's requests are factors of (:func:`editfollower.training.losses.request_anchor`).
 ANCHORS: tuple[str, ...] = ("history", "recorded")
-#: How the kept checkpoint is chosen (:mod:`editfollower.train`, "Selection").
+#: How the kept checkpoint is chosen (:mod:`editfollower.training.train`, "Selection").
 SELECTIONS: tuple[str, ...] = ("knob", "loss")
 #: How an Edit_ model reads a request (:attr:`ModelConfig.request`).
 REQUESTS: tuple[str, ...] = ("relative", "absolute")
@@ -196,8 +196,8 @@ class ModelConfig:
 
     @property
     def coolness(self) -> float:
-        """The ``coolness`` an IDM-driven model passes to :func:`~editfollower.physics.idm_acceleration`."""
-        from editfollower.physics import COOLNESS  # torch: only when a model is driven
+        """The ``coolness`` an IDM-driven model passes to :func:`~editfollower.core.physics.idm_acceleration`."""
+        from editfollower.core.physics import COOLNESS  # torch: only when a model is driven
 
         return COOLNESS if self.cah else 0.0
 
@@ -230,7 +230,7 @@ ARCHITECTURE_OPTIONS: dict[str, tuple[str, ...]] = {
 
 @dataclass(frozen=True)
 class WindowConfig:
-    """How events become training and evaluation windows (:func:`editfollower.windows.make_windows`), and the
+    """How events become training and evaluation windows (:func:`editfollower.data.windows.make_windows`), and the
     psi options of their labels; a trained model is read with the same ones."""
 
     hz: float = setting(HZ, "model rate [1/s]", above=0.0)
@@ -251,7 +251,7 @@ class WindowConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything besides the architecture and the windows that decides a training run's numbers (help texts:
-    the fields'; :mod:`editfollower.train` describes the anchor, the selection and the budget)."""
+    the fields'; :mod:`editfollower.training.train` describes the anchor, the selection and the budget)."""
 
     epochs: int = setting(30, "most epochs", min=1)
     batch_size: int = setting(128, "windows per optimizer step (the global batch under torchrun)", min=1)

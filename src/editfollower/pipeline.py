@@ -31,14 +31,14 @@ from typing import Any
 
 from editfollower import __version__
 from editfollower.bundled import bundled
+from editfollower.core.errors import EditFollowerError
+from editfollower.core.files import atomic_write
 from editfollower.data import Criteria, load_events
 from editfollower.data.split import assign_splits
 from editfollower.data.store import read_events, write_events
-from editfollower.errors import EditFollowerError
+from editfollower.data.summary import format_summary, plot_summary, summarize
 from editfollower.experiments.benchmark import BenchmarkResult, combine_shards, plan_runs, run_benchmark
-from editfollower.files import atomic_write
 from editfollower.presets import Preset, Settings, load_preset
-from editfollower.summary import format_summary, plot_summary, summarize
 
 STAGES = 6
 #: The preset that says what the main job trains (models, metrics, seeds, budget and the shared settings).

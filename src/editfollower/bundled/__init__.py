@@ -45,7 +45,7 @@ BUNDLED: dict[str, BundledDataset] = {
 
 def bundled(name: str) -> BundledDataset:
     """The bundled dataset ``name``; an unknown name lists the known ones."""
-    from editfollower.errors import DataError
+    from editfollower.core.errors import DataError
 
     if name not in BUNDLED:
         raise DataError(f"no bundled dataset {name!r}; bundled: {', '.join(BUNDLED)}")

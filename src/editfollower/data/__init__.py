@@ -1,4 +1,4 @@
-"""Dataset loaders and the extraction driver: raw files -> :class:`~editfollower.types.Event` lists or stores.
+"""Dataset loaders and the extraction driver: raw files -> :class:`~editfollower.core.types.Event` lists or stores.
 
 The package's face: the names callers use, re-exported from the modules that define them.
 

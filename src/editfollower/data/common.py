@@ -1,7 +1,7 @@
 """What every loader shares: the extraction criteria, the run finder, file listing and input checks.
 
 A loader turns raw files into per-sample arrays sorted by (follower, time), marks which samples are usable,
-and calls :func:`find_runs`; each run that lasts long enough becomes one :class:`~editfollower.types.Event`.
+and calls :func:`find_runs`; each run that lasts long enough becomes one :class:`~editfollower.core.types.Event`.
 Writing the segmentation once keeps every dataset's events defined the same way (docs/design.md, "Event").
 """
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from editfollower.errors import DataError, NoEventsError
+from editfollower.core.errors import DataError, NoEventsError
 
 
 @dataclass(frozen=True)

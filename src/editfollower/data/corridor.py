@@ -24,8 +24,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs
-from editfollower.types import Event
 
 #: Default |lateral offset| of a leader's centre from the follower's heading line [m] (half a 3.6 m lane).
 MAX_LATERAL_OFFSET = 1.8  # [m]

@@ -15,9 +15,9 @@ from itertools import islice
 from types import ModuleType
 from typing import Any
 
+from editfollower.core.errors import EditFollowerError, MissingDependencyError
 from editfollower.data.common import Criteria
 from editfollower.data.units import INTERNAL_ERROR, Skipped, UnitResult, UnitTask, run_unit
-from editfollower.errors import EditFollowerError, MissingDependencyError
 
 ENGINES = ("pool", "ray")
 

@@ -23,13 +23,13 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from editfollower.core.errors import DataError, MissingDependencyError
+from editfollower.core.types import Event
 from editfollower.data.common import Criteria, require_events
 from editfollower.data.engines import ENGINES, import_ray, unit_results
 from editfollower.data.remote import is_uri
 from editfollower.data.sources import loader_module, loader_options
 from editfollower.data.units import DATA_ERROR, INTERNAL_ERROR, NOT_DATA, Skipped, UnitResult, UnitTask, plan_units
-from editfollower.errors import DataError, MissingDependencyError
-from editfollower.types import Event
 
 
 class SkippedFilesWarning(UserWarning):

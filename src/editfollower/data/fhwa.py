@@ -23,10 +23,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
+from editfollower.core.errors import DataError
+from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs, list_files, require_columns, require_finite
 from editfollower.data.plausibility import check_events, check_plausible, speed_along_travel
-from editfollower.errors import DataError
-from editfollower.types import Event
 
 DT = 0.1  # [s] the pairs are sampled at 10 Hz
 GRID_TOLERANCE = 1e-3  # [s] largest distance of a timestamp from the 0.1 s grid (the files round to 0.1 s)

@@ -38,10 +38,10 @@ from typing import Any
 
 import numpy as np
 
+from editfollower.core.errors import DataError
+from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs, list_files
 from editfollower.data.plausibility import check_events, check_plausible, speed_along_travel
-from editfollower.errors import DataError
-from editfollower.types import Event
 
 DT_OBJECT = 0.1  # [s] TransFollower / FollowNet object arrays are 10 Hz
 DT_STACKED = 0.04  # [s] FollowNet's HighD (N, 4, 375) array is 25 Hz

@@ -54,10 +54,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
+from editfollower.core.errors import DataError
+from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs, list_files, require_finite
 from editfollower.data.plausibility import check_events, check_plausible, speed_along_travel
-from editfollower.errors import DataError
-from editfollower.types import Event
 
 DT = 0.1  # [s] NGSIM frames are 1/10 s
 FOOT = 0.3048  # [m]

@@ -44,7 +44,7 @@ the standstill tolerance of :mod:`editfollower.data.plausibility` is a damaged f
 by linear interpolation first (the JRC already did so for gaps up to 1 s in some campaigns); longer ones still
 break runs, since an event cannot hold NaN.
 
-Damaged files are refused with a :class:`~editfollower.errors.DataError` naming the file: every speed must be
+Damaged files are refused with a :class:`~editfollower.core.errors.DataError` naming the file: every speed must be
 plausible m/s and every stored value plausible (:mod:`editfollower.data.plausibility`), and where positions exist
 the distance the vehicles cover per step must match their speed within a factor of 2 (a speed column in km/h
 moves 3.6 times too fast). A NaN ``Time`` or a time axis off the 0.1 s grid (beyond a tenth of a step: stamps
@@ -63,10 +63,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
+from editfollower.core.errors import DataError
+from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs, list_files, require_finite
 from editfollower.data.plausibility import check_events, speed_along_travel
-from editfollower.errors import DataError
-from editfollower.types import Event
 
 DT = 0.1  # [s] every OpenACC campaign is resampled to 10 Hz
 EARTH_RADIUS = 6_371_000.0  # [m]

@@ -14,7 +14,7 @@ Invalid sample versus corrupt file:
 - A value beyond physics (a speed of 1e308 m/s or of -5 m/s, an acceleration of 500 m/s^2, a gap of 1e308 m,
   infinity, a time step of 0 or 10 s) is a *corrupt file*: no vehicle can have it, so the column is in another
   unit, shifted, or damaged, and its neighbours cannot be trusted either. It is never silently dropped or
-  clipped: the file is refused with a :class:`~editfollower.errors.DataError` naming the file, the quantity, the
+  clipped: the file is refused with a :class:`~editfollower.core.errors.DataError` naming the file, the quantity, the
   offending value and the limit.
 
 Two allowances for the noise of real recordings:
@@ -46,8 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
-from editfollower.errors import DataError
-from editfollower.types import Event
+from editfollower.core.errors import DataError
+from editfollower.core.types import Event
 
 #: Speed range [m/s] of what a loader stores. Every loader stores the speed as a magnitude along the direction
 #: of travel, so a negative value is impossible; 75 m/s (270 km/h) is above any vehicle on the roads these

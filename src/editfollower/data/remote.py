@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from editfollower.errors import DataError
+from editfollower.core.errors import DataError
 
 
 @dataclass(frozen=True)

@@ -4,9 +4,9 @@ Each source is a module with two functions, imported only when that source is as
 heavy, dataset-specific dependencies such as protobuf load lazily):
 
 - ``discover(path: Path) -> list[Path]``: the units of work under ``path`` (a CSV, a TFRecord, a HighD
-  recording's ``NN_tracks.csv``...); raises :class:`~editfollower.errors.DataError` when there is none.
+  recording's ``NN_tracks.csv``...); raises :class:`~editfollower.core.errors.DataError` when there is none.
 - ``load_unit(unit: Path, criteria: Criteria, **options) -> list[Event]``: the events of one unit; a file that
-  cannot be used raises :class:`~editfollower.errors.DataError` naming the file and the problem.
+  cannot be used raises :class:`~editfollower.core.errors.DataError` naming the file and the problem.
 
 and optionally:
 
@@ -27,7 +27,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from editfollower.errors import DataError
+from editfollower.core.errors import DataError
 
 #: source name -> module implementing it. A plain dict: adding a source is one line here.
 SOURCES: dict[str, str] = {

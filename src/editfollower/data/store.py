@@ -31,11 +31,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from editfollower.core.errors import DataError, SchemaError
+from editfollower.core.files import atomic_write
+from editfollower.core.types import Event
 from editfollower.data.common import Criteria
 from editfollower.data.plausibility import check_events
-from editfollower.errors import DataError, SchemaError
-from editfollower.files import atomic_write
-from editfollower.types import Event
 
 SCHEMA_NAME = "editfollower.events"
 SCHEMA_VERSION = 1
@@ -359,7 +359,7 @@ def check_output(path: str | Path, parts: bool) -> Path:
 def remove_stale_temporaries(folder: str | Path, names: Iterable[str]) -> list[Path]:
     """Delete the temporaries that an interrupted atomic write of one of the files ``names`` left in ``folder``.
 
-    Only names of the form :func:`~editfollower.files.atomic_write` gives its temporaries are removed, so no
+    Only names of the form :func:`~editfollower.core.files.atomic_write` gives its temporaries are removed, so no
     other file is ever touched. Two extractions writing to one output at once are not supported.
 
     Returns:

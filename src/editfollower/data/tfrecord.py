@@ -28,7 +28,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-from editfollower.errors import DataError
+from editfollower.core.errors import DataError
 
 #: file names of TFRecord files as the Waymo datasets release them (``*.tfrecord-00000-of-01000``, ``*.tfrecord``,
 #: gzip-compressed ``*.tfrecord.gz``)

@@ -15,11 +15,11 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from editfollower.core.errors import DataError, MissingDependencyError
+from editfollower.core.types import Event
 from editfollower.data.common import Criteria
 from editfollower.data.remote import Remote, fetch, is_uri, list_remote
 from editfollower.data.sources import loader_module, non_data_note
-from editfollower.errors import DataError, MissingDependencyError
-from editfollower.types import Event
 
 #: kinds of :class:`Skipped` entries
 DATA_ERROR = "data error"

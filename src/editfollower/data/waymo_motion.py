@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 
+from editfollower.core.errors import DataError
+from editfollower.core.types import Event
 from editfollower.data.common import Criteria, list_files
 from editfollower.data.corridor import MAX_FILL_GAP, MAX_HEADING_DIFF, MAX_LATERAL_OFFSET, Tracks, extract_events
 from editfollower.data.plausibility import check_events, check_plausible
 from editfollower.data.tfrecord import PATTERNS, iter_records
 from editfollower.data.waymo import frame_grid
 from editfollower.data.waymo_protos import TRACK_TYPE_VEHICLE, parse
-from editfollower.errors import DataError
-from editfollower.types import Event
 
 SOURCE = "waymo-motion"
 DT = 0.1  # [s] states are 10 Hz

@@ -18,7 +18,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-from editfollower.errors import DataError, MissingDependencyError
+from editfollower.core.errors import DataError, MissingDependencyError
 
 #: The human-readable copy of the messages declared below.
 PROTO_FILE = Path(__file__).with_name("protos") / "waymo_minimal.proto"

@@ -6,12 +6,12 @@ Run directory layout (everything needed to rebuild the tables stays in it)::
 
     OUT/runs/seed<k>/<run>/run.json          the run's resolved configuration: its preset, the explicit settings
                                               that overrode it, its RunConfig (written before training)
-                           model.pt, last.pt, log.csv, config.toml     the training run (editfollower.train)
+                           model.pt, last.pt, log.csv, config.toml     the training run (editfollower.training.train)
                            train_result.json  written when training finished
                            evaluation.json    the evaluation (editfollower.experiments.evaluate), with timings
     OUT/results.json, results.csv             one flat record per run and seed, with the settings and the time
                                               it took (editfollower.experiments.records)
-    OUT/table_accuracy.{md,csv,tex}            the paper's table (editfollower.tables.accuracy_table)
+    OUT/table_accuracy.{md,csv,tex}            the paper's table (editfollower.experiments.tables.accuracy_table)
     OUT/table_safety.{md,csv,tex}              safety, leak-free and controllability
     OUT/table_equal_requests.{md,csv,tex}      every Edit_ model against Edit_IDM and IDM at the same request
     OUT/table_training.{md,csv,tex}            epochs, kept epoch, and epochs and minutes to the aims (from log.csv)
@@ -36,7 +36,7 @@ Choices:
   :mod:`~editfollower.experiments.claims`), so that a second invocation into the same ``out`` waits for it
   instead of training it at the same time; the claim of a process that is gone is taken over.
 - Warm start (``warm_start=True``): each ``Edit_`` run starts from the kept checkpoint of its same-seed baseline
-  (:func:`~editfollower.warm_start.warm_start`), which the plan trains first; the path goes into the run's
+  (:func:`~editfollower.training.warm_start.warm_start`), which the plan trains first; the path goes into the run's
   configuration. Under shards, an ``Edit_`` run whose baseline another shard trains waits for it (the plan's order
   makes every wait one on an earlier run, so shards never wait on each other in a circle).
 - Presets (:mod:`editfollower.presets`, ``configs/benchmark/*.toml``): each leak-free ``Edit_`` run built as its
@@ -57,10 +57,10 @@ from pathlib import Path
 from typing import Any
 
 from editfollower import __version__
-from editfollower.checkpoint import dataset_fingerprint
 from editfollower.config import RunConfig, TrainConfig, load_run_config
-from editfollower.discourtesy import METRICS
-from editfollower.errors import DataError, EditFollowerError
+from editfollower.core.discourtesy import METRICS
+from editfollower.core.errors import DataError, EditFollowerError
+from editfollower.core.types import Event
 from editfollower.experiments.claims import CLAIM_FILE, claim_run, release_run
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
 from editfollower.experiments.jsonfiles import read_json, write_json
@@ -77,10 +77,10 @@ from editfollower.experiments.plan import (
     water_level,
 )
 from editfollower.experiments.records import RESULTS_JSON, Results, read_results, write_results
+from editfollower.models.checkpoint import dataset_fingerprint
 from editfollower.presets import Resolved, Settings, baseline_settings, differences, merge, resolve
-from editfollower.run_dir import aims_reached, read_log
-from editfollower.train import train
-from editfollower.types import Event
+from editfollower.training.run_dir import aims_reached, read_log
+from editfollower.training.train import train
 
 #: The plan's names (:mod:`editfollower.experiments.plan`), importable from here as before.
 __all__ = [
@@ -111,7 +111,7 @@ class Setup:
 
     Attributes:
         runs: runs in the plan (every shard's). seeds: K. events: events given. fingerprint: their
-        :func:`~editfollower.checkpoint.dataset_fingerprint`. models, metrics: as asked. budget_minutes: wall
+        :func:`~editfollower.models.checkpoint.dataset_fingerprint`. models, metrics: as asked. budget_minutes: wall
         time [min] (None: no limit). shared_config: the settings every run shares (a job's under the explicit
         ones, nested by section: model, train and windows).
         warm_start: Edit_ runs start from their same-seed baseline. configs: every run's resolved configuration,

@@ -5,9 +5,9 @@ draws its figures).
 For every evaluation event of the chosen split (each event's first window: recorded history, then a horizon
 generated in closed loop, windows as :func:`~editfollower.experiments.evaluate.evaluate_checkpoint` makes them
 from the checkpoint's training config) the psi the model was trained to take as factor 1 (its training anchor,
-:func:`~editfollower.windows.request_anchor`: the calibrated history psi, or the recorded psi for the paper's
+:func:`~editfollower.data.windows.request_anchor`: the calibrated history psi, or the recorded psi for the paper's
 recipe) is multiplied by each factor (default 0.5, 0.75, 1, 1.25, 1.5) and the model drives the horizon again
-(:func:`editfollower.metrics.sweep`). Measured per event and factor:
+(:func:`editfollower.evaluation.metrics.sweep`). Measured per event and factor:
 behaved psi (the model's own metric on the generated horizon), mean time gap, gap, speed and RMS jerk.
 
 Choices where the issue left room:
@@ -17,12 +17,12 @@ Choices where the issue left room:
   over the valid horizon samples [m/s]) and (b) the event whose leader-speed standard deviation is closest to
   the median over all events (other than (a); the first on ties). The rule is written in each figure's caption.
 - Sine-wave lead (:func:`sine_windows`, :class:`SineLead`): a steady 4 s history (leader and follower at the mean
-  speed, 20 m/s by default, at the IDM equilibrium gap of :data:`~editfollower.physics.IDM_DEFAULTS`, 34.4 m at
+  speed, 20 m/s by default, at the IDM equilibrium gap of :data:`~editfollower.core.physics.IDM_DEFAULTS`, 34.4 m at
   20 m/s), then a leader speed ``mean + amplitude sin(2 pi t / period)`` (3 m/s, 15 s) for 30 s, longer than the
   11 s training horizon (marked in the figure) so that two whole periods show; the followers ask for
   ``factor x`` the checkpoint's training median psi.
-- Time gaps: :func:`editfollower.definitions.time_gap`, counting only samples faster than
-  :data:`~editfollower.definitions.MIN_SPEED_FOR_TIME_GAP`.
+- Time gaps: :func:`editfollower.core.definitions.time_gap`, counting only samples faster than
+  :data:`~editfollower.core.definitions.MIN_SPEED_FOR_TIME_GAP`.
 - A directory argument means every ``**/model.pt`` below it (sorted; ``last.pt`` is ignored) whose model is an
   ``Edit_`` one; baselines found there are skipped with a note. A baseline given as a file is an error.
   Checkpoints that share a label (the same model and metric from two runs) get the run directory appended.
@@ -39,15 +39,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from editfollower.checkpoint import Checkpoint, load_checkpoint
-from editfollower.definitions import MIN_SPEED_FOR_TIME_GAP, time_gap
-from editfollower.errors import DataError, EditFollowerError
+from editfollower.core.definitions import MIN_SPEED_FOR_TIME_GAP, time_gap
+from editfollower.core.errors import DataError, EditFollowerError
+from editfollower.core.physics import Rollout, idm_equilibrium_gap
+from editfollower.core.types import Event
+from editfollower.data.windows import HISTORY_S, HZ, WindowBatch, request_anchor
+from editfollower.evaluation.metrics import FACTORS, Sweep, behaved, run, sweep
 from editfollower.experiments.control_summary import SUMMARY_COLUMNS
 from editfollower.experiments.evaluate import evaluation_windows
-from editfollower.metrics import FACTORS, Sweep, behaved, run, sweep
-from editfollower.physics import Rollout, idm_equilibrium_gap
-from editfollower.types import Event
-from editfollower.windows import HISTORY_S, HZ, WindowBatch, request_anchor
+from editfollower.models.checkpoint import Checkpoint, load_checkpoint
 
 CASE_RULE = (
     "Case events chosen by rule, not by hand: (a) the event whose leader speed varies most in its horizon "
@@ -111,7 +111,7 @@ class ModelControllability:
         name, metric: architecture and psi metric. split, split_seed: evaluation split. event_ids: (N,) one per
         window row. same_data: the events are the checkpoint's training data (same fingerprint).
         summary: the numbers of ``SUMMARY_COLUMNS`` (control_summary). per_factor: per-factor means over events
-        (lists of K; the RMS jerk pooled over them, :meth:`~editfollower.metrics.Sweep.rms_jerk_per_factor`).
+        (lists of K; the RMS jerk pooled over them, :meth:`~editfollower.evaluation.metrics.Sweep.rms_jerk_per_factor`).
         sweep: the sweep (rollouts included). windows: the N evaluation windows. case_events: the picked events.
         sine: the sine-wave case. psi_median: the training median psi [raw].
     """
@@ -279,10 +279,12 @@ def sine_windows(
     gap_m: float | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> WindowBatch:
-    """``n`` identical windows of a leader whose speed follows a sine, ready for :func:`editfollower.metrics.run`.
+    """``n`` identical windows of a leader whose speed follows a sine, ready for
+    :func:`editfollower.evaluation.metrics.run`.
 
     History (``history_s``): leader and follower steady at ``lead.mean_speed`` with ``gap_m`` between them
-    (default :func:`~editfollower.physics.idm_equilibrium_gap` with :data:`~editfollower.physics.IDM_DEFAULTS`),
+    (default :func:`~editfollower.core.physics.idm_equilibrium_gap` with
+    :data:`~editfollower.core.physics.IDM_DEFAULTS`),
     ``dv = 0``. Horizon (``lead.duration_s``): leader speed at ``t = dt, 2 dt, ...`` is ``mean + amplitude sin(2 pi
     t / period)`` [m/s]. There is no recorded follower: the ``speed`` and ``gap`` targets are NaN and ``psi`` is
     empty; every horizon sample is valid.

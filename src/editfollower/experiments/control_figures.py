@@ -1,8 +1,8 @@
 """The figures of the controllability experiment, from what :mod:`~editfollower.experiments.control_analysis`
-measured; each is written as PNG and SVG (:mod:`editfollower.plots`).
+measured; each is written as PNG and SVG (:mod:`editfollower.experiments.plots`).
 
 - ``time_gap_density``: pooled time gaps of every horizon sample that has one (follower faster than
-  :data:`~editfollower.definitions.MIN_SPEED_FOR_TIME_GAP`) of every event, at the smallest factor, the factor
+  :data:`~editfollower.core.definitions.MIN_SPEED_FOR_TIME_GAP`) of every event, at the smallest factor, the factor
   closest to 1 and the largest (:func:`~editfollower.experiments.control_analysis.density_factors`); the
   recorded followers dashed for reference. One panel per model.
 - ``requested_vs_behaved``: requested against behaved psi of every event at every factor, one panel per model.
@@ -18,9 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from editfollower import plots
-from editfollower.definitions import MIN_SPEED_FOR_TIME_GAP
-from editfollower.discourtesy import UNITS
+from editfollower.core.definitions import MIN_SPEED_FOR_TIME_GAP
+from editfollower.core.discourtesy import UNITS
+from editfollower.core.types import Feature
+from editfollower.evaluation.metrics import time_gaps
+from editfollower.experiments import plots
 from editfollower.experiments.control_analysis import (
     CASE_RULE,
     ModelControllability,
@@ -28,8 +30,6 @@ from editfollower.experiments.control_analysis import (
     recorded_time_gaps,
 )
 from editfollower.experiments.control_summary import factor_text
-from editfollower.metrics import time_gaps
-from editfollower.types import Feature
 
 
 def _psi_axis(metric: str) -> str:

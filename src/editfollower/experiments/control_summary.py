@@ -13,9 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from editfollower.errors import DataError
+from editfollower.core.errors import DataError
 from editfollower.experiments.jsonfiles import read_json
-from editfollower.table_format import TextTable, text_table_markdown
+from editfollower.experiments.table_format import TextTable, text_table_markdown
 
 #: Per-model numbers of ``summary.csv`` / ``summary.md``, with their labels.
 SUMMARY_COLUMNS: dict[str, str] = {

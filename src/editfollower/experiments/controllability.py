@@ -26,9 +26,11 @@ from typing import Any
 import pandas as pd
 from tqdm.auto import tqdm
 
-from editfollower.checkpoint import dataset_fingerprint
-from editfollower.discourtesy import UNITS
-from editfollower.errors import DataError, EditFollowerError
+from editfollower.core.discourtesy import UNITS
+from editfollower.core.errors import DataError, EditFollowerError
+from editfollower.core.files import atomic_write
+from editfollower.core.types import Event
+from editfollower.evaluation.metrics import FACTORS
 from editfollower.experiments.control_analysis import (
     CASE_RULE,
     ModelControllability,
@@ -42,9 +44,7 @@ from editfollower.experiments.control_figures import draw_figures
 from editfollower.experiments.control_summary import SUMMARY_COLUMNS, ControlSummary, factor_text, summary_cell
 from editfollower.experiments.evaluate import EVAL_SPLITS
 from editfollower.experiments.jsonfiles import write_json
-from editfollower.files import atomic_write
-from editfollower.metrics import FACTORS
-from editfollower.types import Event
+from editfollower.models.checkpoint import dataset_fingerprint
 
 #: Columns of ``controllability.csv``.
 CSV_COLUMNS = (

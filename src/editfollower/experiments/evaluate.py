@@ -15,7 +15,7 @@ What is measured, all on closed-loop rollouts of each event's first window (4 s 
   leak-free row (the recorded psi summarises the future it is scored on). Its courtesy figures compare behaved
   psi with the recorded psi, as for a baseline: the request itself is constant.
 - ``psi_history`` (``Edit_`` only): asked for the psi of each event's recorded *history*
-  (:func:`~editfollower.discourtesy.history_psi`, the 4 s before the horizon; the training median where the
+  (:func:`~editfollower.core.discourtesy.history_psi`, the 4 s before the horizon; the training median where the
   history gives none, e.g. a stopped follower for the headway metric), uncalibrated, a second leak-free row: what
   an ACC that estimates the driver's style from the recent past would get. A knob strong enough to override the
   history makes the median row poor (everybody drives at the median style); this row tells that apart from a
@@ -23,10 +23,11 @@ What is measured, all on closed-loop rollouts of each event's first window (4 s 
   metric), so this row is biased for the speed, acceleration and jerk metrics.
 - ``psi_anchor`` (``Edit_`` models trained with ``anchor="history"`` only; None otherwise): asked for factor 1 of
   the anchor they were trained with, the *calibrated* history psi
-  (:meth:`~editfollower.windows.Normalization.anchor_psi`): the leak-free headline figure of such a model, "drive
+  (:meth:`~editfollower.data.windows.Normalization.anchor_psi`): the leak-free headline figure of such a model, "drive
   like this driver". It also says which calibration was applied (``calibrated`` False: a checkpoint older than the
   calibration, whose history psi is used as it is).
-- ``controllability`` (``Edit_`` only): :func:`editfollower.metrics.sweep` summary around the anchor the model was
+- ``controllability`` (``Edit_`` only): :func:`editfollower.evaluation.metrics.sweep` summary around the anchor the
+model was
   trained with (``base``: the calibrated history psi or the recorded psi) (per-event Spearman of factor vs behaved
   psi, wrong-way fraction, behaved psi ratio 1.5x / 0.5x, time-gap change 0.5x -> 1.5x, whether the mean time gap
   moves monotonically, the largest RMS jerk and collision rate of a factor) plus the per-factor means.
@@ -43,16 +44,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from editfollower.checkpoint import Checkpoint, dataset_fingerprint, load_checkpoint
+from editfollower.core.discourtesy import METRICS, history_psi
+from editfollower.core.errors import DataError, EditFollowerError
+from editfollower.core.names import CONTROL_FIGURES, FIGURES
+from editfollower.core.stats import pearson
+from editfollower.core.types import Event
 from editfollower.data.split import SPLITS, split_events
-from editfollower.discourtesy import METRICS, history_psi
-from editfollower.errors import DataError, EditFollowerError
-from editfollower.losses import request_anchor
-from editfollower.metrics import FACTORS, accuracy_and_safety, behaved, courtesy_mse, run, sweep
-from editfollower.names import CONTROL_FIGURES, FIGURES
-from editfollower.stats import pearson
-from editfollower.types import Event
-from editfollower.windows import WindowBatch, make_windows
+from editfollower.data.windows import WindowBatch, make_windows
+from editfollower.evaluation.metrics import FACTORS, accuracy_and_safety, behaved, courtesy_mse, run, sweep
+from editfollower.models.checkpoint import Checkpoint, dataset_fingerprint, load_checkpoint
+from editfollower.training.losses import request_anchor
 
 EVAL_SPLITS: tuple[str, ...] = (*SPLITS, "all")
 
@@ -152,7 +153,7 @@ def evaluate_checkpoint(
     """Every evaluation figure of one checkpoint on one split of ``events`` (see the module docstring).
 
     Args:
-        checkpoint: a checkpoint file or a loaded :class:`~editfollower.checkpoint.Checkpoint`.
+        checkpoint: a checkpoint file or a loaded :class:`~editfollower.models.checkpoint.Checkpoint`.
         events: every event of the data set; the split is taken with the checkpoint's split seed, so the
             test events are the ones the model never saw when ``events`` is its training data.
         split: ``test`` (default), ``val``, ``train`` or ``all``.

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from editfollower.errors import DataError
-from editfollower.files import atomic_write
+from editfollower.core.errors import DataError
+from editfollower.core.files import atomic_write
 
 
 def clean_json(value: Any) -> Any:

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from editfollower.config import METRICS, load_run_config
-from editfollower.errors import EditFollowerError
+from editfollower.core.errors import EditFollowerError
+from editfollower.core.names import ARCHITECTURES, run_id, run_label
 from editfollower.models import MODELS
-from editfollower.names import ARCHITECTURES, run_id, run_label
-from editfollower.run_dir import read_log
+from editfollower.training.run_dir import read_log
 
 #: Architectures of the benchmark, in table order.
 MODEL_NAMES: tuple[str, ...] = tuple(ARCHITECTURES)

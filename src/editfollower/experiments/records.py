@@ -5,13 +5,15 @@ Layout of a benchmark directory ``OUT`` (the part this module writes and reads):
     OUT/results.json                   {"title", "about", "records"}: the records and the lines saying how they
                                        were made (what the report reads back)
     OUT/results.csv                    the records as a table
-    OUT/table_accuracy.{md,csv,tex}    the paper's table (editfollower.tables.accuracy_table)
-    OUT/table_safety.{md,csv,tex}      safety, leak-free and controllability (editfollower.tables.safety_table)
+    OUT/table_accuracy.{md,csv,tex}    the paper's table (editfollower.experiments.tables.accuracy_table)
+    OUT/table_safety.{md,csv,tex}      safety, leak-free and controllability
+    (editfollower.experiments.tables.safety_table)
     OUT/table_equal_requests.{md,csv,tex}  every Edit_ model against Edit_IDM and IDM at the same request
     OUT/table_training.{md,csv,tex}    epochs, the kept epoch, and the epochs and minutes to meet the aims
     OUT/benchmark.md                   the title, the lines and the tables
 
-Both the files here and the report render the tables of :func:`editfollower.tables.benchmark_tables` from the
+Both the files here and the report render the tables of :func:`editfollower.experiments.tables.benchmark_tables` from
+the
 same records. The module needs no torch, so a report of a finished run starts quickly.
 """
 
@@ -24,10 +26,10 @@ from typing import Any
 
 import pandas as pd
 
-from editfollower.errors import DataError, EditFollowerError
+from editfollower.core.errors import DataError, EditFollowerError
+from editfollower.core.files import atomic_write
 from editfollower.experiments.jsonfiles import read_json, write_json
-from editfollower.files import atomic_write
-from editfollower.tables import Table, benchmark_tables, to_markdown, write_table
+from editfollower.experiments.tables import Table, benchmark_tables, to_markdown, write_table
 
 RESULTS_JSON = "results.json"
 #: Keys every record has (the tables group by them).
@@ -50,7 +52,7 @@ class Results:
     about: tuple[str, ...] = ()
 
     def tables(self) -> dict[str, Table]:
-        """The tables by name (:func:`editfollower.tables.benchmark_tables`)."""
+        """The tables by name (:func:`editfollower.experiments.tables.benchmark_tables`)."""
         return benchmark_tables(self.records)
 
 

@@ -12,11 +12,12 @@ look is :mod:`editfollower.experiments.report_render`).
 Sections, each included when its files exist (layout of ``run_dir``)::
 
     Verdict           benchmark/results.json (a few lines: which knobs work, accuracy against IDM, the cost of the
-                      knob at factor 1, comfort and safety against the aims of editfollower.knob, and which
+                      knob at factor 1, comfort and safety against the aims of editfollower.evaluation.knob, and which
                       checkpoint, benchmark/runs/<run_id>/model.pt, to hand to the ACC)
     Dataset summary   summary.txt, summary.png, labels.csv (counts of events by split x leader type)
     Benchmark tables  benchmark/results.json (the records, rendered as the tables the benchmark writes, by
-                      editfollower.tables, with the benchmark's title and settings: accuracy, safety, and every
+                      editfollower.experiments.tables, with the benchmark's title and settings: accuracy, safety, and
+                      every
                       Edit_ model against Edit_IDM and IDM at the same request)
     Controllability   controllability/controllability.json (the per-model summary, as summary.md shows it),
                       controllability/figures/**/*.png (SVG twins are ignored)
@@ -31,7 +32,7 @@ and says that the commands are unknown.
 
 Bad input: with ``strict=True`` (the default) a file that is present but unusable (a PNG that does not decode, a
 JSON file that is not of the documented shape, a ``labels.csv`` without its columns, text that is not UTF-8)
-raises :class:`~editfollower.errors.DataError` naming the file, before anything is written: a report that
+raises :class:`~editfollower.core.errors.DataError` naming the file, before anything is written: a report that
 silently lacks a figure is easy to misread. With ``strict=False`` such a file is skipped and the report shows a
 visible note in its place (and :attr:`ReportResult.skipped` lists it). Both outputs are written atomically.
 """
@@ -55,8 +56,9 @@ from urllib.parse import quote
 import pandas as pd
 
 from editfollower import __version__
+from editfollower.core.errors import DataError
+from editfollower.core.files import atomic_write
 from editfollower.data.split import SPLITS
-from editfollower.errors import DataError
 from editfollower.experiments.control_summary import read_control_summary
 from editfollower.experiments.jsonfiles import read_json
 from editfollower.experiments.records import RESULTS_JSON, Results, read_results
@@ -74,9 +76,8 @@ from editfollower.experiments.report_render import (
     table_part,
     text_table_html,
 )
+from editfollower.experiments.table_format import TextTable, text_table_markdown
 from editfollower.experiments.verdict import verdict
-from editfollower.files import atomic_write
-from editfollower.table_format import TextTable, text_table_markdown
 
 __all__ = ["ReportResult", "build_report", "current_versions", "figure_caption"]
 

@@ -4,7 +4,8 @@ renderers of text, tables and figures into both, and the two pages.
 The HTML page needs nothing else: the CSS is inline, there is no script and no web font, figures come as
 ``data:`` URIs, and a Content-Security-Policy ``<meta>`` forbids the browser to fetch anything but ``data:``
 images. Text from the run's files is HTML-escaped everywhere. The benchmark tables come as
-:class:`editfollower.table_format.Table` objects, the same ones the benchmark writes as Markdown, CSV and LaTeX.
+:class:`editfollower.experiments.table_format.Table` objects, the same ones the benchmark writes as Markdown, CSV and
+LaTeX.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-from editfollower.table_format import Table, TextTable, best_rows, cell_text, to_markdown
+from editfollower.experiments.table_format import Table, TextTable, best_rows, cell_text, to_markdown
 
 # Only data: images and the inline style sheet may load; everything else (scripts, fonts, frames, links that
 # prefetch) is refused by the browser even if some input text smuggled a reference in.
@@ -148,7 +149,8 @@ def _wrap(head: Iterable[str], body: Iterable[str]) -> str:
 
 def table_html(table: Table) -> str:
     """A benchmark table as an HTML ``<table>`` (in a horizontally scrolling ``<div>``): a full-width row per
-    block title, numbers right-aligned, each block's best values in ``<strong>`` (as :func:`~editfollower.table_format.
+    block title, numbers right-aligned, each block's best values in ``<strong>`` (as
+    :func:`~editfollower.experiments.table_format.
     to_markdown` marks them)."""
     best = best_rows(table)
     n = len(table.columns) + 1
@@ -176,7 +178,8 @@ def table_part(table: Table) -> Part:
 
 
 def text_table_html(table: TextTable) -> str:
-    """A :class:`~editfollower.table_format.TextTable` as an HTML ``<table>``: each column aligned as the table says,
+    """A :class:`~editfollower.experiments.table_format.TextTable` as an HTML ``<table>``: each column aligned as the
+    table says,
     or, where it says nothing, the cells that are numbers right-aligned."""
 
     def style(j: int) -> str:

@@ -1,8 +1,10 @@
 """The report's verdict: what a person reads first, in ten seconds, from the benchmark's records.
 
-Which knobs work (judged by :func:`editfollower.knob.knob_misses` on :func:`editfollower.knob.seed_means`, the one
+Which knobs work (judged by :func:`editfollower.evaluation.knob.knob_misses` on
+:func:`editfollower.evaluation.knob.seed_means`, the one
 judge), each model's accuracy against IDM with its spread over seeds, what the knob costs at factor 1 and whether it
-beats Edit_IDM, comfort and collisions against the product aims of :mod:`editfollower.knob`, and which checkpoint to
+beats Edit_IDM, comfort and collisions against the product aims of :mod:`editfollower.evaluation.knob`, and which
+checkpoint to
 hand to the ACC.
 """
 
@@ -15,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from editfollower import reference
-from editfollower.knob import (
+from editfollower.core.names import ARCHITECTURES, display_name, run_id, run_label
+from editfollower.evaluation.knob import (
     COLLISION_RATE_MAX,
     COMFORT_JERK_RATIO_MAX,
     COMFORT_RMS_JERK_MAX,
@@ -27,9 +29,9 @@ from editfollower.knob import (
     knob_misses,
     seed_means,
 )
-from editfollower.names import ARCHITECTURES, display_name, run_id, run_label
-from editfollower.table_format import Cell, format_number
-from editfollower.tables import METRIC_BLOCKS
+from editfollower.experiments.table_format import Cell, format_number
+from editfollower.experiments.tables import METRIC_BLOCKS
+from editfollower.models import reference
 
 __all__ = ["verdict"]
 
@@ -130,8 +132,9 @@ def verdict(records: Sequence[Mapping[str, Any]], run_dir: Path | None = None) -
 
     Every figure is the mean over seeds of the records (:func:`~editfollower.experiments.evaluate.
     flatten_evaluation`), a ratio is one of two such means. A knob is judged by
-    :func:`~editfollower.knob.knob_misses` alone, comfort by :func:`~editfollower.knob.comfort_excess`, the rest
-    against the product aims of :mod:`editfollower.knob`. A figure that is not in the records reads ``n/a``.
+    :func:`~editfollower.evaluation.knob.knob_misses` alone, comfort by
+    :func:`~editfollower.evaluation.knob.comfort_excess`, the rest
+    against the product aims of :mod:`editfollower.evaluation.knob`. A figure that is not in the records reads ``n/a``.
     ``run_dir``: where the checkpoint is looked for (its path is given relative to it). Returns (heading, lines)
     pairs.
     """
@@ -216,7 +219,8 @@ def _cost_line(m: _Model, own: _Model | None, edit_idm: _Model | None) -> tuple[
 
 
 def _comfort_judged(excess: Mapping[str, float]) -> str:
-    """:func:`_judge` of the comfort aims from :func:`~editfollower.knob.comfort_excess` (NaN: not judged)."""
+    """:func:`_judge` of the comfort aims from :func:`~editfollower.evaluation.knob.comfort_excess` (NaN: not
+    judged)."""
     return _judge(*(None if math.isnan(e) else e == 0 for e in excess.values()))
 
 

@@ -4,12 +4,12 @@ baseline every ``Edit_`` model is judged against at the same request."""
 
 from __future__ import annotations
 
+from editfollower.data.windows import Normalization
 from editfollower.models.base import ARCHITECTURE_OPTIONS, CarFollowingModel, ModelConfig
 from editfollower.models.idm import IDMFollower
 from editfollower.models.lstm import LSTMFollower
 from editfollower.models.lstm_idm import LSTMIDMFollower
 from editfollower.models.transformer import TransformerFollower
-from editfollower.windows import Normalization
 
 MODELS: dict[str, type[CarFollowingModel]] = {}
 

@@ -1,8 +1,8 @@
 """What every car-following model shares: its config, input standardization and the closed-loop forward pass.
 
-A model is a :class:`~editfollower.physics.Policy` (``begin`` over the recorded history, ``step`` per horizon
+A model is a :class:`~editfollower.core.physics.Policy` (``begin`` over the recorded history, ``step`` per horizon
 step) plus standardization buffers fitted on the training split. ``forward`` is always
-:func:`~editfollower.physics.rollout`: no model has a second way to produce a trajectory.
+:func:`~editfollower.core.physics.rollout`: no model has a second way to produce a trajectory.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import torch
 from torch import Tensor, nn
 
 from editfollower.config import ARCHITECTURE_OPTIONS, DEFAULT_REQUEST, REQUESTS, ModelConfig
-from editfollower.physics import ACCEL_LIMIT, Rollout, rollout
-from editfollower.types import N_STATE_FEATURES
-from editfollower.windows import Normalization
+from editfollower.core.physics import ACCEL_LIMIT, Rollout, rollout
+from editfollower.core.types import N_STATE_FEATURES
+from editfollower.data.windows import Normalization
 
 __all__ = ["ARCHITECTURE_OPTIONS", "DEFAULT_REQUEST", "REQUESTS", "CarFollowingModel", "ModelConfig"]
 
@@ -105,7 +105,7 @@ class CarFollowingModel(nn.Module):
 
     def observed_psi(self, history: Tensor) -> Tensor | None:
         """(B,) raw psi that the history (B, H, 4) raw shows, in ``history``'s dtype
-        (:meth:`~editfollower.windows.Normalization.observed_psi`, the leak-free anchor), for an ``Edit_`` model
+        (:meth:`~editfollower.data.windows.Normalization.observed_psi`, the leak-free anchor), for an ``Edit_`` model
         that reads its request relative to it; None otherwise."""
         if not self.config.conditioned or self.config.request != "relative":
             return None

@@ -4,8 +4,8 @@ and loss as every learned model: the physics anchor they must beat.
 ``Edit_IDM`` (``config.conditioned``) is the baseline at equal requests. Each of the six raw (unsquashed)
 parameters is an affine function of how far the request departs from the style the window's own history shows,
 ``raw = raw0 + w (z(psi) - z(psi_observed))`` with ``z = standardize_psi`` and ``psi_observed`` the calibrated
-history psi (:meth:`~editfollower.windows.Normalization.observed_psi`, the anchor of leak-free training), squashed
-into :data:`~editfollower.physics.IDM_BOUNDS` as for IDM. Asked for the driver's own style it is the fitted IDM;
+history psi (:meth:`~editfollower.data.windows.Normalization.observed_psi`, the anchor of leak-free training), squashed
+into :data:`~editfollower.core.physics.IDM_BOUNDS` as for IDM. Asked for the driver's own style it is the fitted IDM;
 asked for twice that, every driver's parameters move by the same amount. An absolute request (a time gap) keeps
 its meaning through the observed style: asking a driver who keeps 2 s for 1 s moves the parameters as far as
 asking one who keeps 1 s for 0.5 s.
@@ -20,7 +20,7 @@ option loads with it).
 follow the request; no prior such as ``T = 1 / psi`` is built in (the jam spacing s0 and the horizon's transient
 stand between T and the behaved ``v / gap``, and it would give Edit_IDM a hand-made start that no other ``Edit_``
 model gets). Every ``Edit_`` model is judged against Edit_IDM at the same request
-(:func:`editfollower.tables.equal_request_table`).
+(:func:`editfollower.experiments.tables.equal_request_table`).
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
+from editfollower.core.physics import IDM_BOUNDS, IDM_DEFAULTS, IDMParams, idm_acceleration
+from editfollower.core.types import Feature
+from editfollower.data.windows import Normalization
 from editfollower.models.base import CarFollowingModel, ModelConfig
-from editfollower.physics import IDM_BOUNDS, IDM_DEFAULTS, IDMParams, idm_acceleration
-from editfollower.types import Feature
-from editfollower.windows import Normalization
 
 #: IDM's squashed parameters learn at this multiple of the network learning rate (1e-2 vs 1e-3, docs/design.md).
 IDM_LR_MULTIPLIER = 10.0

@@ -1,7 +1,7 @@
 """``lstm``: an LSTM encoder over the history; an LSTM cell steps through the horizon in closed loop.
 
 The whole model is :meth:`LSTMFollower.begin` (encode) and :meth:`LSTMFollower.step` (one decoder step and the
-head); an optional fast path (:mod:`editfollower.fastpath`) must give the numbers of these two.
+head); an optional fast path (:mod:`editfollower.core.fastpath`) must give the numbers of these two.
 """
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from editfollower import fastpath
-from editfollower.fastpath.lstm import lstm_inference
+from editfollower.core import fastpath
+from editfollower.data.windows import Normalization
 from editfollower.models.base import CarFollowingModel, ModelConfig, bounded_acceleration
+from editfollower.models.fastpath.lstm import lstm_inference
 from editfollower.models.knob_branch import KnobBranch
-from editfollower.windows import Normalization
 
 
 class LSTMState(NamedTuple):
@@ -95,5 +95,5 @@ class LSTMFollower(CarFollowingModel):
         return bounded_acceleration(raw.squeeze(-1)), state._replace(h=h, c=c, knob_h=knob_h, knob_c=knob_c)
 
 
-# the model's fast paths (editfollower.fastpath): the dependency points from the model to its accelerator
+# the model's fast paths (editfollower.core.fastpath): the dependency points from the model to its accelerator
 fastpath.register(LSTMFollower, inference=lstm_inference)

@@ -1,13 +1,13 @@
 """``lstm_idm``: an LSTM reads the history (and psi) and sets the six IDM parameters; the IDM drives the horizon.
 
-Parameters are squashed into the physical bounds of docs/design.md (:data:`~editfollower.physics.IDM_BOUNDS`) and
+Parameters are squashed into the physical bounds of docs/design.md (:data:`~editfollower.core.physics.IDM_BOUNDS`) and
 start at typical passenger-car values. The encoder's final state sets one parameter set per event. By default
 (``idm_per_step=True``) an LSTM cell then runs along the horizon and adds a correction to those parameters at every
 step from what the follower observes; the correction starts at zero, so an untrained per-step model drives as the
 per-event one, and the cell only has to learn how the driver departs from the event's parameters (fitting the
 parameters from scratch at every step overfits the few training events: docs/results.md). ``idm_per_step=False``
 keeps the event's parameter set for the whole horizon (an interpretable driver, but a weak knob for the paper's
-metrics: see ModelConfig). Either way :func:`~editfollower.physics.idm_acceleration` itself, with its guards,
+metrics: see ModelConfig). Either way :func:`~editfollower.core.physics.idm_acceleration` itself, with its guards,
 produces every acceleration, so its interaction term always brakes for a closing gap.
 
 An ``Edit_`` model reads psi in one of two ways. By default the request is an input of the network itself (a psi
@@ -23,15 +23,15 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from editfollower import fastpath
-from editfollower.fastpath.lstm_idm import lstm_idm_inference, lstm_idm_rollout
+from editfollower.core import fastpath
+from editfollower.core.physics import IDM_DEFAULTS, N_IDM, IDMParams, idm_acceleration
+from editfollower.core.types import N_STATE_FEATURES, Feature
+from editfollower.data.windows import Normalization
 from editfollower.models.base import CarFollowingModel, ModelConfig
+from editfollower.models.fastpath.lstm_idm import lstm_idm_inference, lstm_idm_rollout
 from editfollower.models.idm import IDM_LR_MULTIPLIER
 from editfollower.models.knob_branch import KnobBranch
 from editfollower.models.lstm import encode, history_lstm
-from editfollower.physics import IDM_DEFAULTS, N_IDM, IDMParams, idm_acceleration
-from editfollower.types import N_STATE_FEATURES, Feature
-from editfollower.windows import Normalization
 
 
 class LSTMIDMState(NamedTuple):
@@ -159,5 +159,5 @@ class LSTMIDMFollower(CarFollowingModel):
         return IDMParams.from_raw(self.raw_params(state.h, state.psi))  # a re-estimating model's event heads
 
 
-# the model's fast paths (editfollower.fastpath): the dependency points from the model to its accelerator
+# the model's fast paths (editfollower.core.fastpath): the dependency points from the model to its accelerator
 fastpath.register(LSTMIDMFollower, inference=lstm_idm_inference, rollout=lstm_idm_rollout)

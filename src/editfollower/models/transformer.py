@@ -8,7 +8,7 @@ each layer keeps the keys and values of the tokens so far in a cache, so each st
 :meth:`DecoderLayer.forward` is the one definition of a decoder step. Where the keys and values live is the
 cache's business: :class:`KVCache` (the default, grown by one token per step), :class:`SlotCache` (a fixed
 capacity, whose tensors are the ONNX export's state) or the training fast path's
-(:mod:`editfollower.fastpath.transformer`); a cache takes one token's queries, keys and values (B, width) and
+(:mod:`editfollower.models.fastpath.transformer`); a cache takes one token's queries, keys and values (B, width) and
 returns its attention (B, width). :class:`TransformerState` holds the caches between steps.
 """
 
@@ -22,11 +22,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from editfollower import fastpath
-from editfollower.fastpath.transformer import transformer_rollout
+from editfollower.core import fastpath
+from editfollower.data.windows import Normalization
 from editfollower.models.base import CarFollowingModel, ModelConfig, bounded_acceleration
+from editfollower.models.fastpath.transformer import transformer_rollout
 from editfollower.models.knob_branch import KnobBranch
-from editfollower.windows import Normalization
 
 MAX_POSITIONS = 1024  # history + horizon steps the positional table covers
 
@@ -254,5 +254,5 @@ class TransformerFollower(CarFollowingModel):
         return bounded_acceleration(raw.squeeze(-1)), state._replace(knob_h=knob_h, knob_c=knob_c)
 
 
-# the model's fast paths (editfollower.fastpath): the dependency points from the model to its accelerator
+# the model's fast paths (editfollower.core.fastpath): the dependency points from the model to its accelerator
 fastpath.register(TransformerFollower, rollout=transformer_rollout)

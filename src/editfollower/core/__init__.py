@@ -1,0 +1,1 @@
+"""The lowest layer: errors, event types, definitions, physics, discourtesy, files, statistics."""

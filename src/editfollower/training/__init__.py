@@ -1,0 +1,1 @@
+"""Training: losses, the trainer, run directories, warm starts, distributed helpers."""
