@@ -146,9 +146,18 @@ def unknown_citations(files: Iterable[tuple[str, str]], titles: set[str]) -> lis
     return missing
 
 
-def package_modules() -> set[str]:
-    """The top-level module and package names of editfollower (``physics``, ``data``, ``sim``...)."""
-    return {m.name for m in pkgutil.iter_modules(editfollower.__path__)}
+def package_modules() -> dict[str, str]:
+    """The names a doc may start a dotted name with -> the module they name, relative to editfollower: every
+    top-level module and package (``data``, ``config``), and the last part of every submodule whose last part is
+    unique in the package (``physics`` -> ``core.physics``, ``sim`` -> ``control.sim``)."""
+    found = [
+        m.name.removeprefix("editfollower.") for m in pkgutil.walk_packages(editfollower.__path__, "editfollower.")
+    ]
+    short: dict[str, list[str]] = {}
+    for name in found:
+        short.setdefault(name.rpartition(".")[2], []).append(name)
+    names = {leaf: full[0] for leaf, full in short.items() if len(full) == 1}
+    return {**names, **{name: name for name in found if "." not in name}}
 
 
 def _import(name: str) -> ModuleType | None:
@@ -162,13 +171,14 @@ def _import(name: str) -> ModuleType | None:
         raise
 
 
-def name_exists(name: str, modules: set[str]) -> bool | None:
+def name_exists(name: str, modules: dict[str, str]) -> bool | None:
     """Whether the dotted ``name`` (``physics.advance``, ``data.store.SKIPPED_COLUMNS``, ``TrainConfig.anchor``
     after a module) is a module of editfollower or an attribute (or dataclass field) of one; None when its first
     part is not an editfollower module (``acc.step``, ``torch.load``) or an optional dependency is missing."""
     parts = name.split(".")
     if parts[0] not in modules:
         return None
+    parts = [*modules[parts[0]].split("."), *parts[1:]]
     try:
         for i in range(len(parts), 0, -1):
             obj: object = _import(".".join(parts[:i]))
@@ -186,7 +196,7 @@ def name_exists(name: str, modules: set[str]) -> bool | None:
     return True
 
 
-def unknown_names(files: Iterable[tuple[str, str]], modules: set[str]) -> list[str]:
+def unknown_names(files: Iterable[tuple[str, str]], modules: dict[str, str]) -> list[str]:
     """``file: name`` for every dotted editfollower name in a code span of ``files`` ((name, text) pairs) that
     does not exist."""
     missing = []
@@ -199,11 +209,14 @@ def unknown_names(files: Iterable[tuple[str, str]], modules: set[str]) -> list[s
 
 def missing_files(files: Iterable[tuple[str, str]], root: Path) -> list[str]:
     """``file: path`` for every ``.py`` path in a code span of ``files`` that exists neither from ``root`` nor
-    from the package folder ``root/src/editfollower`` (templates such as ``data/<source>.py`` are skipped)."""
+    from the package folder ``root/src/editfollower`` or one of its subpackages (``physics.py`` is
+    ``core/physics.py``; templates such as ``data/<source>.py`` are skipped)."""
+    package = root / "src" / "editfollower"
+    bases = [root, package, *(init.parent for init in package.rglob("__init__.py"))]
     missing = []
     for file, text in files:
         for path in FILE_NAME.findall(text):
-            if not any((base / path).is_file() for base in (root, root / "src" / "editfollower")):
+            if not any((base / path).is_file() for base in bases):
                 missing.append(f"{file}: {path}")
     return missing
 
