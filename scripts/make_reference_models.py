@@ -2,7 +2,7 @@
 
 Each model is trained with the command recorded beside it, evaluated on the test split of its split seed, and
 copied with its figures into ``src/editfollower/bundled/models`` (``models.json``, read by
-:mod:`editfollower.models.reference`). Run by hand: ``python scripts/make_reference_models.py [--work DIR]``; a model
+:mod:`editfollower.bundled.reference`). Run by hand: ``python scripts/make_reference_models.py [--work DIR]``; a model
 whose run directory under ``--work`` already holds a ``model.pt`` is evaluated, not trained again.
 """
 
@@ -15,11 +15,11 @@ import sys
 from pathlib import Path
 
 from editfollower.bundled import bundled
+from editfollower.bundled.reference import INDEX, MODELS_DIR
 from editfollower.cli import main as cli
 from editfollower.data import load_events
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
 from editfollower.models.checkpoint import load_checkpoint
-from editfollower.models.reference import INDEX, MODELS_DIR
 
 #: name -> (what it is, the `editfollower train` arguments after the event store): the main job's settings
 #: (configs/main.toml; no benchmark preset fits these per-event ACC-model runs), split seed 0

@@ -711,7 +711,7 @@ def test_checkpoint_corrupted(tmp_path, checkpoint_bytes, operation):
 def test_checkpoint_crafted_pickle_is_refused_and_runs_nothing(tmp_path):
     marker = tmp_path / "marker"
     path = put(tmp_path, {}) / "model.pt"
-    torch.save({"format": "editfollower.models.checkpoint", "state_dict": RunsCode(marker)}, path)
+    torch.save({"format": "editfollower.checkpoint", "state_dict": RunsCode(marker)}, path)
     assert settle(lambda: load_model(path), tmp_path, "model.pt") == CLEAN
     assert not marker.exists()
     torch.load(path, weights_only=False)  # the file is live: an unrestricted load runs it

@@ -33,7 +33,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     # the package's __init__ is core: Python runs it before any module of the package, and it holds only the
     # errors, Event and __version__ that every layer reads
     # with the one run configuration and its presets (torch-free; the psi metrics' names live in config)
-    "core": (ROOT, "core", "config", "presets"),
+    "core": (ROOT, "core", "config", "presets", "bundled"),
     "data": ("data",),
     "models": ("models",),
     # what training selects by and the experiments report: the accuracy, safety and sweep figures, the knob's aims
@@ -41,7 +41,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "training": ("training",),
     "control": ("control",),
     "experiments": ("experiments",),
-    "face": ("cli", "cli_config", "cli_commands", "pipeline", "bundled"),
+    "face": ("cli", "cli_config", "cli_commands", "pipeline"),
 }
 
 

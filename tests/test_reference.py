@@ -7,13 +7,12 @@ import json
 
 import pytest
 
-from editfollower.bundled import bundled
+from editfollower.bundled import bundled, reference
 from editfollower.cli import main
 from editfollower.control.follower import Follower
 from editfollower.control.web.engine import find_checkpoints
 from editfollower.core.errors import DataError
 from editfollower.data import load_events
-from editfollower.models import reference
 from editfollower.models.checkpoint import dataset_fingerprint, load_checkpoint
 
 

@@ -202,8 +202,8 @@ def _factors(text: str, flag: str = "--factors") -> tuple[float, ...]:
 
 def cmd_controllability(args: argparse.Namespace) -> int:
     """Scale every test event's psi by each factor, generate, measure; numbers and figures into --out."""
+    from editfollower.bundled.reference import resolve
     from editfollower.experiments.controllability import format_summary, run_controllability
-    from editfollower.models.reference import resolve
 
     factors = _factors(args.factors)
     checkpoints = [resolve(c) for c in args.checkpoint]  # a shipped model's name ("default") is its file

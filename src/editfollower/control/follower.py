@@ -195,7 +195,7 @@ class Follower:
 
         Args:
             checkpoint: path of a ``.pt`` checkpoint, a loaded one, or the name of a shipped reference model
-                (:mod:`editfollower.models.reference`): ``"default"`` is the headway knob.
+                (:mod:`editfollower.bundled.reference`): ``"default"`` is the headway knob.
             safety: the safety filter's numbers; None switches the filter off (the command is then only bounded
                 by the physics' +-ACCEL_LIMIT).
             refresh_s: re-begin the model from its rolling history every ``refresh_s`` seconds; ``math.inf``

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from editfollower.bundled import reference
 from editfollower.core.names import ARCHITECTURES, display_name, run_id, run_label
 from editfollower.evaluation.knob import (
     COLLISION_RATE_MAX,
@@ -31,7 +32,6 @@ from editfollower.evaluation.knob import (
 )
 from editfollower.experiments.table_format import Cell, format_number
 from editfollower.experiments.tables import METRIC_BLOCKS
-from editfollower.models import reference
 
 __all__ = ["verdict"]
 

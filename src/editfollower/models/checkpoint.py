@@ -24,14 +24,15 @@ import numpy as np
 import torch
 
 from editfollower import __version__
+from editfollower.bundled import reference
 from editfollower.config import ConfigError, ModelConfig, RunConfig, load_run_config
 from editfollower.core.errors import DataError, SchemaError
 from editfollower.core.files import atomic_write
 from editfollower.core.types import Event
 from editfollower.data.windows import Normalization
-from editfollower.models import CarFollowingModel, build_model, reference
+from editfollower.models import CarFollowingModel, build_model
 
-FORMAT = "editfollower.models.checkpoint"
+FORMAT = "editfollower.checkpoint"
 FORMAT_VERSION = 1
 
 
@@ -207,7 +208,7 @@ def _check_finite(state: Mapping[str, Any], config: ModelConfig, normalization: 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
     """Rebuild the model stored in ``path`` (or the shipped reference model that ``path`` names, ``"default"``
-    included: :func:`editfollower.models.reference.resolve`).
+    included: :func:`editfollower.bundled.reference.resolve`).
 
     Raises:
         DataError: missing, truncated or corrupt file, or weights (or the psi median) holding NaN or infinite

@@ -43,6 +43,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from editfollower.bundled.reference import reference_models, resolve
 from editfollower.control.follower import Follower, ObservationError
 from editfollower.control.safety import SafetyConfig
 from editfollower.control.sim.profiles import LeadProfile, from_event, make_profile
@@ -53,7 +54,6 @@ from editfollower.core.errors import EditFollowerError
 from editfollower.core.types import Event
 from editfollower.evaluation.metrics import TTC_CAP, time_to_collision
 from editfollower.models.checkpoint import load_checkpoint
-from editfollower.models.reference import reference_models, resolve
 
 DURATION_S = 60.0  # [s] longest run shown (synthetic scenarios; recorded events are cut to it)
 TTC_CAP_S = TTC_CAP  # [s] a larger TTC, or an opening gap, counts as no conflict
@@ -91,7 +91,7 @@ def find_checkpoints(checkpoint: str | Path | None = None, cwd: str | Path | Non
     """The checkpoints the page offers, preferred first.
 
     Args:
-        checkpoint: a ``.pt`` file (offered alone) or a shipped model's name (:mod:`editfollower.models.reference`), a
+        checkpoint: a ``.pt`` file (offered alone) or a shipped model's name (:mod:`editfollower.bundled.reference`), a
             directory (every ``model.pt`` below it, or every ``.pt`` if it holds no ``model.pt``), or None: the run
             directory of the README's main command, ``runs/fhwa`` relative to ``cwd``, or where there is none,
             the shipped reference models.

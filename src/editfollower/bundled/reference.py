@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-MODELS_DIR = Path(__file__).parent / "bundled" / "models"
+MODELS_DIR = Path(__file__).parent / "models"
 INDEX = MODELS_DIR / "models.json"
 DEFAULT = "default"
 
