@@ -30,6 +30,7 @@ IGNORED = {
     "model_config",
     "config",
     "run_config",
+    "windows",
     "training",
 }
 

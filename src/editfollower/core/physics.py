@@ -71,8 +71,24 @@ class IDMParams:
     @classmethod
     def from_unit(cls, unit: Sequence[Tensor]) -> IDMParams:
         """The parameters from their squashed values ``sigmoid(raw)`` in (0, 1), one tensor each, ordered as
-        :data:`IDM_BOUNDS` (a fast path that keeps the sigmoid for its backward passes them in its own layout)."""
+        :data:`IDM_BOUNDS`."""
         return cls(*(lo + (hi - lo) * u for u, (lo, hi) in zip(unit, IDM_BOUNDS.values(), strict=True)))
+
+    @staticmethod
+    def stacked_bounds(like: Tensor, dims: int = 2) -> tuple[Tensor, Tensor]:
+        """Lower bounds and widths of :data:`IDM_BOUNDS` as (6, 1, ...) tensors of ``dims`` dimensions in ``like``'s
+        dtype and device: the squash in the fast paths' stacked (6, ...) layout (:meth:`from_stacked_unit`)."""
+        shape = (len(IDM_BOUNDS),) + (1,) * (dims - 1)
+        lo = like.new_tensor([lo for lo, _ in IDM_BOUNDS.values()]).view(shape)
+        width = like.new_tensor([hi - lo for lo, hi in IDM_BOUNDS.values()]).view(shape)
+        return lo, width
+
+    @classmethod
+    def from_stacked_unit(cls, unit: Tensor, lo: Tensor, width: Tensor) -> IDMParams:
+        """:meth:`from_unit` in the fast paths' layout: ``unit`` (6, ...) squashed values, ``lo`` and ``width`` from
+        :meth:`stacked_bounds`. The bounds as tensors round unlike :meth:`from_unit`'s Python floats (within float32
+        rounding), so the two layouts stay as they were trained (the fast paths are switchable, see core.fastpath)."""
+        return cls(*(unit * width + lo).unbind(0))
 
     @staticmethod
     def raw_from_values(values: dict[str, float]) -> Tensor:

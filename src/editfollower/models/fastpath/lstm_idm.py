@@ -28,18 +28,12 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from editfollower.core.physics import IDM_BOUNDS, N_IDM, IDMParams, Rollout, advance, idm_acceleration
+from editfollower.core.physics import N_IDM, IDMParams, Rollout, advance, idm_acceleration
 from editfollower.core.types import N_STATE_FEATURES, Feature
 from editfollower.models.fastpath.lstm import InferenceCell, cell_weights
 
 if TYPE_CHECKING:  # the model module registers this fast path: it imports this module, not the other way round
     from editfollower.models.lstm_idm import LSTMIDMFollower
-
-
-def _widths(like: Tensor) -> Tensor:
-    """Widths (6, 1) of :data:`IDM_BOUNDS` (the squash's derivative, ``width sigmoid'``), in ``like``'s dtype and
-    device."""
-    return like.new_tensor([hi - lo for lo, hi in IDM_BOUNDS.values()]).unsqueeze(1)
 
 
 def _observed(observation: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -132,7 +126,7 @@ class DecoderStep:
                 self.gate_bias = gate_bias
             else:  # psi's column times psi
                 self.gate_bias = torch.addr(gate_bias.expand(len(z), -1), z, cell.weight_ih[:, N_STATE_FEATURES])
-            self.scale = _widths(h0)
+            self.lo, self.scale = IDMParams.stacked_bounds(h0)
             self.h, self.c = h0.detach(), c0.detach()
         self.saved: list[tuple[Tensor, ...]] = []  # per step: x, h_prev, gate activations, c_prev, tanh c, h
         self.observations: list[Tensor] = []
@@ -151,7 +145,7 @@ class DecoderStep:
         if self.z is not None:  # + z step_slope_head
             raw.addcmul_(self.z, correction[N_IDM:])
         sig = raw.sigmoid_()  # kept for the backward: IDMParams.from_raw in the (6, B) layout
-        params = IDMParams.from_unit(sig.unbind(0))
+        params = IDMParams.from_stacked_unit(sig, self.lo, self.scale)
         self.saved.append((x, h_prev, gates, c_prev, tanh_c, self.h))
         self.observations.append(observation)
         self.sigmoids.append(sig)
@@ -161,7 +155,10 @@ class DecoderStep:
     def _start_backward(self) -> None:
         """The IDM's derivatives at every step, the recurrent adjoints and the gradient accumulators."""
         sig = torch.stack(self.sigmoids, dim=1)  # (6, F, B)
-        params = torch.stack(list(IDMParams.from_unit(sig.unbind(0)).as_dict().values()))  # the forward's, op for op
+        lo, width = self.lo.unsqueeze(2), self.scale.unsqueeze(2)
+        params = torch.stack(
+            list(IDMParams.from_stacked_unit(sig, lo, width).as_dict().values())
+        )  # the forward's, op for op
         d_params, self.d_obs_idm = idm_derivatives(torch.stack(self.observations), params, self.coolness)
         d_raw = d_params * ((1.0 - sig) * sig * self.scale.unsqueeze(2))  # through the squash
         self.d_head = d_raw if self.z is None else torch.cat([d_raw, d_raw * self.z])  # [step | step slope] head
@@ -297,6 +294,7 @@ class LSTMIDMInference:
         weight, bias = torch.cat([head.weight for head in heads]), torch.cat([head.bias for head in heads])
         self.w_head = self.cell.stack(weight, None, bias)  # (6 or 12, K): the heads read h alone
         self.event = state.idm_raw.t().contiguous()  # (6, B)
+        self.lo, self.scale = IDMParams.stacked_bounds(self.event)
 
     def forward(self, k: int, observation: Tensor) -> Tensor:
         """observation (B, 4) raw -> (B,) IDM command [m/s^2] (``k`` is not needed)."""
@@ -305,7 +303,7 @@ class LSTMIDMInference:
         raw = correction[:N_IDM].add_(self.event)  # the event's parameters + step_head
         if self.z is not None:  # + z step_slope_head
             raw.addcmul_(self.z, correction[N_IDM:])
-        params = IDMParams.from_unit(raw.sigmoid_().unbind(0))  # IDMParams.from_raw in the (6, B) layout
+        params = IDMParams.from_stacked_unit(raw.sigmoid_(), self.lo, self.scale)  # from_raw in the (6, B) layout
         gap, v_follower, v_leader = _observed(observation)
         return idm_acceleration(gap, v_follower, v_leader, params, self.coolness)
 
