@@ -9,6 +9,7 @@ inside each verb, so that a verb loads only what it uses.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from editfollower.core.errors import EditFollowerError
+from editfollower.core.files import check_output, check_outputs_apart, output_lock
 
 #: ``extract``'s exit status when files were skipped (0: none; 2: an error stopped it)
 EXIT_SKIPPED = 3
@@ -115,15 +117,29 @@ def cmd_datasets(args: argparse.Namespace) -> int:
 
 def cmd_extract(args: argparse.Namespace) -> int:
     """Extract car-following events from raw files into an event store (one file, or a parts directory)."""
-    from editfollower.data import extract_events, extract_parts, loader_options, store
+    from editfollower.data import loader_options, store
 
     criteria = _criteria(args)
     options = parse_options(args.option, loader_options(args.source), args.source)
     if args.workers is not None and args.workers < 1:
         raise EditFollowerError(f"--workers must be at least 1, got {args.workers}")
     path = _resolve_path(args.source, args.path)
-    output = store.check_output(args.output, parts=args.parts)  # before reading any input: fail in a second
+    output = Path(args.output)
     table = store.skipped_table_path(output, parts=args.parts)
+    # an output inside a local input folder would be read as input by the next run: refused
+    check_outputs_apart([output, table], [] if isinstance(path, str) else [path])
+    store.check_output(output, parts=args.parts)  # before reading any input: fail in a second
+    lock = output_lock(output) if args.parts else output_lock(output.parent, name=f".{output.name}.lock")
+    with lock:
+        return _extract(args, path, output, table, criteria, options)
+
+
+def _extract(
+    args: argparse.Namespace, path: Path | str, output: Path, table: Path, criteria: Any, options: dict[str, Any]
+) -> int:
+    """``extract`` once its output is checked and locked."""
+    from editfollower.data import extract_events, extract_parts, store
+
     run = dict(workers=args.workers, engine=args.engine, progress=not args.quiet, strict=args.strict)
     start = time.perf_counter()
     if args.parts:
@@ -152,11 +168,14 @@ def cmd_info(args: argparse.Namespace) -> int:
     from editfollower.data.store import read_events
     from editfollower.data.summary import format_summary, plot_summary, summarize
 
+    store = Path(args.events)
+    png = Path(args.png) if args.png else store.with_name(store.stem + "_summary.png")
+    for output in [png, *([args.json] if args.json else [])]:
+        check_output(output)
+    check_outputs_apart([png, *([args.json] if args.json else [])], [store])
     events = read_events(args.events)
     summary = summarize(events, seed=args.seed)
     print(format_summary(summary, title=f"{args.events}: {len(events)} events"))
-    store = Path(args.events)
-    png = Path(args.png) if args.png else store.with_name(store.stem + "_summary.png")
     plot_summary(summary, png, title=f"{store.name}: {len(events)} car-following events")
     if args.json:
         tables = {
@@ -177,15 +196,17 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
 
     if args.budget_minutes is not None and args.budget_minutes <= 0:
         raise EditFollowerError(f"--budget-minutes must be positive, got {args.budget_minutes:g}")
-    run_pipeline(
-        Path(args.out),
-        seed=args.seed,
-        seeds=args.seeds,
-        progress=not args.quiet,
-        budget_minutes=args.budget_minutes,
-        workers=args.workers,
-        train=not args.data_only,
-    )
+    out = check_output(args.out, "dir")
+    with output_lock(out):
+        run_pipeline(
+            out,
+            seed=args.seed,
+            seeds=args.seeds,
+            progress=not args.quiet,
+            budget_minutes=args.budget_minutes,
+            workers=args.workers,
+            train=not args.data_only,
+        )
     return 0
 
 
@@ -210,8 +231,10 @@ def cmd_controllability(args: argparse.Namespace) -> int:
     for given, checkpoint in zip(args.checkpoint, checkpoints, strict=True):
         if not checkpoint.exists():
             raise EditFollowerError(f"{given}: no such checkpoint file or directory")
-    events = _read_store(args.events)
-    result = run_controllability(checkpoints, events, Path(args.out), factors=factors, split=args.split)
+    out = check_output(args.out, "dir")
+    with output_lock(out):
+        events = _read_store(args.events)
+        result = run_controllability(checkpoints, events, out, factors=factors, split=args.split)
     print(format_summary(result))
     return 0
 
@@ -223,18 +246,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from editfollower.models.checkpoint import load_checkpoint
 
     check_fleet(len(_factors(args.psi, "--psi")) if args.psi else 3, args.platoon)  # before any work
+    out = check_output(args.out, "dir")
     conditioned = load_checkpoint(args.checkpoint).config.conditioned  # a bad checkpoint fails here, clearly
     factors = _factors(args.psi, "--psi") if args.psi else ((0.5, 1.0, 1.5) if conditioned else None)
-    paths = simulate_command(
-        args.checkpoint,
-        args.lead,
-        factors,
-        args.out,
-        platoon=args.platoon,
-        safety=not args.no_safety,
-        read_events=_read_store,
-        progress=not args.quiet,
-    )
+    with output_lock(out):
+        paths = simulate_command(
+            args.checkpoint,
+            args.lead,
+            factors,
+            out,
+            platoon=args.platoon,
+            safety=not args.no_safety,
+            read_events=_read_store,
+            progress=not args.quiet,
+        )
     print(format_summary(json.loads(Path(paths["summary"]).read_text())))
     print(f"\ntrajectories: {paths['trajectories']}")
     return 0
@@ -245,17 +270,19 @@ def cmd_sumo(args: argparse.Namespace) -> int:
     from editfollower.control.sim.sumo import format_summary, run_sumo
 
     factors = _factors(args.psi) if args.psi else None
-    result = run_sumo(
-        args.checkpoint,
-        args.scenario,
-        psi_factors=factors,
-        out=args.out,
-        duration_s=args.duration,
-        n_vehicles=args.vehicles,
-        penetration=args.penetration,
-        seed=args.seed,
-        safety=not args.no_safety,
-    )
+    out = check_output(args.out, "dir")
+    with output_lock(out):
+        result = run_sumo(
+            args.checkpoint,
+            args.scenario,
+            psi_factors=factors,
+            out=out,
+            duration_s=args.duration,
+            n_vehicles=args.vehicles,
+            penetration=args.penetration,
+            seed=args.seed,
+            safety=not args.no_safety,
+        )
     print(format_summary(result.summary))
     print(f"\nfloating-car data and summary: {args.out}")
     return 0
@@ -286,8 +313,9 @@ def _is_loopback(host: str) -> bool:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """The one-step policy of a checkpoint, with its state as inputs and outputs, as ONNX ([export] extra)."""
-    from editfollower.control.export import export_checkpoint
+    from editfollower.control.export import check_export_outputs, export_checkpoint
 
+    check_export_outputs(args.output, [args.checkpoint])  # before loading or tracing: nothing stray on a refusal
     result = export_checkpoint(args.checkpoint, args.output, max_steps=args.max_steps)
     print(f"step graph:  {result.step_path}\nbegin graph: {result.begin_path}")
     print(f"state: {', '.join(result.state)}")
@@ -300,6 +328,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     html = Path(args.output) if args.output else Path(args.run_dir) / "report.html"
     markdown = Path(args.markdown) if args.markdown else html.with_suffix(".md")
+    for output in (html, markdown):
+        check_output(output)
+    check_outputs_apart([html, markdown])
     build_report(Path(args.run_dir), html, markdown)
     print(f"report: {html}\nmarkdown: {markdown}")
     return 0
@@ -364,19 +395,30 @@ def cmd_train(args: argparse.Namespace) -> int:
     _check_architecture(args.model, settings)
     if metric is None and settings.get("model", {}).get("knob_branch"):
         raise EditFollowerError("--knob-branch is the knob of an Edit_ model: give --courtesy a psi metric")
-    out = Path(args.out)
+    out = _checked_run_dir(args.out)
     resolved = resolve(
         args.model, metric, settings, preset=_chosen_preset(args), baseline=str(out / "baseline" / "model.pt")
     )
     print(f"{resolved.run.model.display_name}: {resolved.describe()}")
     _set_threads(args.threads)
-    events = _read_store(args.events)
-    if resolved.warm_start and "warm_start" not in settings.get("train", {}):
-        baseline = resolve(args.model, None, baseline_settings(settings), preset=False)
-        print(f"training its baseline {baseline.run.model.display_name} first (reused if done) -> {out / 'baseline'}")
-        _train_and_say(baseline.run, events, out / "baseline", True, args.quiet)
-    _train_and_say(resolved.run, events, out, args.resume, args.quiet)
+    with output_lock(out):
+        events = _read_store(args.events)
+        if resolved.warm_start and "warm_start" not in settings.get("train", {}):
+            baseline = resolve(args.model, None, baseline_settings(settings), preset=False)
+            name = baseline.run.model.display_name
+            print(f"training its baseline {name} first (reused if done) -> {out / 'baseline'}")
+            _train_and_say(baseline.run, events, out / "baseline", True, args.quiet)
+        _train_and_say(resolved.run, events, out, args.resume, args.quiet)
     return 0
+
+
+def _checked_run_dir(out: str) -> Path:
+    """``train --out``: a folder whose run files (and its baseline's) can be written, checked before any work."""
+    from editfollower.training.run_dir import CONFIG_FILE, RUN_FILES
+
+    names = (*RUN_FILES, CONFIG_FILE)
+    check_output(Path(out) / "baseline", "dir", files=names)
+    return check_output(out, "dir", files=names)
 
 
 def _train_and_say(run: Any, events: list, out: Path, resume: bool, quiet: bool) -> None:
@@ -405,6 +447,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     if args.split not in EVAL_SPLITS:
         raise EditFollowerError(f"unknown split {args.split!r}; splits: {', '.join(EVAL_SPLITS)}")
+    if args.json:
+        check_output(args.json)
+        check_outputs_apart([args.json], [args.checkpoint, args.events])
     checkpoint = load_checkpoint(args.checkpoint)  # before reading the events: a bad checkpoint fails fast
     events = _read_store(args.events)
     result = evaluate_checkpoint(checkpoint, events, split=args.split)
@@ -419,11 +464,13 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     """The paper's benchmark: train and evaluate every model over K split seeds, write the tables."""
     from editfollower.cli_config import settings_from_args
     from editfollower.config import METRICS, ModelConfig
-    from editfollower.experiments.benchmark import MODEL_NAMES, rebuild_tables, run_benchmark
+    from editfollower.experiments.benchmark import MODEL_NAMES, rebuild_tables
     from editfollower.presets import load_preset, own_options
 
+    out = check_output(args.out, "dir")
     if args.tables_only:
-        files = rebuild_tables(args.out)
+        with output_lock(out):
+            files = rebuild_tables(out)
         print(f"tables rebuilt: {files['benchmark_md']}")
         return 0
     split = lambda values: [x for v in values for x in v.split(",") if x]  # noqa: E731
@@ -444,10 +491,38 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         raise EditFollowerError("--knob-only trains the psi weights of a warm start: give --warm-start too")
     _set_threads(args.threads)
     shard = _shard(args.shard) if args.shard else None
+    with _benchmark_lock(out, shard):
+        _benchmark(args, out, models, metrics, settings, shared, shard)
+    return 0
+
+
+def _benchmark_lock(out: Path, shard: tuple[int, int] | None) -> contextlib.ExitStack:
+    """An unsharded benchmark holds ``out`` alone; the shards of one share it (their runs' claims keep them
+    apart), each shard once: a shared lock on ``out`` and its own shard's lock."""
+    stack = contextlib.ExitStack()
+    with stack:
+        stack.enter_context(output_lock(out, shared=shard is not None))
+        if shard is not None:
+            stack.enter_context(output_lock(out, name=f".editfollower-shard-{shard[0]}-of-{shard[1]}.lock"))
+        return stack.pop_all()
+
+
+def _benchmark(
+    args: argparse.Namespace,
+    out: Path,
+    models: list[str],
+    metrics: list[str],
+    settings: dict[str, Any],
+    shared: dict[str, Any],
+    shard: tuple[int, int] | None,
+) -> None:
+    """``benchmark`` once its output is checked and locked."""
+    from editfollower.experiments.benchmark import run_benchmark
+
     events = _read_store(args.events)
     run_benchmark(
         events,
-        args.out,
+        out,
         seeds=args.seeds,
         models=models,
         metrics=metrics,
@@ -459,7 +534,6 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         warm_start=args.warm_start_runs,
         presets=args.presets,
     )
-    return 0
 
 
 def _shard(text: str) -> tuple[int, int]:

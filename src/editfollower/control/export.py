@@ -101,7 +101,7 @@ from torch import Tensor, nn
 
 from editfollower import __version__
 from editfollower.core.errors import EditFollowerError, MissingDependencyError
-from editfollower.core.files import atomic_write
+from editfollower.core.files import atomic_write, check_output, check_outputs_apart
 from editfollower.core.physics import ACCEL_LIMIT, IDM_BOUNDS, IDMParams
 from editfollower.core.types import N_STATE_FEATURES, Feature
 from editfollower.data.windows import HISTORY_S, HORIZON_S, HZ
@@ -140,6 +140,19 @@ def begin_path_for(path: str | Path) -> Path:
     path = Path(path)
     stem = path.name[: -len(".onnx")] if path.name.endswith(".onnx") else path.name
     return path.with_name(f"{stem}.begin.onnx")
+
+
+def check_export_outputs(path: str | Path, inputs: Sequence[str | Path | Checkpoint] = ()) -> None:
+    """Refuse an export path (the step graph's, or the begin graph's beside it) that cannot be written, or that
+    is one of ``inputs`` (the checkpoint), before anything is traced or written.
+
+    Raises:
+        OutputError: naming the path (see :func:`editfollower.core.files.check_output`).
+    """
+    outputs = [Path(path), begin_path_for(path)]
+    for output in outputs:
+        check_output(output)
+    check_outputs_apart(outputs, [i for i in inputs if not isinstance(i, Checkpoint)])
 
 
 def _import_onnx() -> tuple[Any, Any]:
@@ -400,6 +413,7 @@ def export_model(
         EditFollowerError: an unusable ``max_steps``, or an export whose onnxruntime outputs differ from torch.
     """
     onnx, ort = _import_onnx()
+    check_export_outputs(path)
     capacity = _capacity(model, history_steps, horizon_steps, max_steps)
     original, model = model, _frozen_copy(model)
     begin, step, layout = _graphs(model, capacity)
@@ -435,8 +449,14 @@ def export_model(
     _check(ort, step_data, step, check_step, step_inputs, "step")
 
     step_path, begin_file = Path(path), begin_path_for(path)
+    had_begin = begin_file.exists()
     atomic_write(begin_file, lambda tmp: tmp.write_bytes(begin_data), suffix=".onnx")
-    atomic_write(step_path, lambda tmp: tmp.write_bytes(step_data), suffix=".onnx")
+    try:
+        atomic_write(step_path, lambda tmp: tmp.write_bytes(step_data), suffix=".onnx")
+    except BaseException:
+        if not had_begin:  # no begin graph of its own left beside a step graph that was not written
+            begin_file.unlink(missing_ok=True)
+        raise
     return OnnxExport(
         step_path=step_path,
         begin_path=begin_file,
@@ -546,6 +566,7 @@ def export_checkpoint(
     raises the checkpoint's own DataError / SchemaError naming the file.
     """
     _import_onnx()  # before loading: a missing extra is the first thing to tell
+    check_export_outputs(path, [checkpoint])
     ck = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
     windows = ck.run_config.windows
     hz = windows.hz

@@ -31,3 +31,9 @@ class SchemaError(DataError):
 
 class MissingDependencyError(EditFollowerError, ImportError):
     """An optional dependency (an extra such as ``[waymo]``) of the requested feature is not installed."""
+
+
+class OutputError(DataError):
+    """An output path that cannot be written as asked: a directory where a file is wanted (or the reverse), a
+    parent that is a file or cannot be written, a device, FIFO or socket, an input, or one another process
+    writes now. A DataError, so that the store's output check (which raised one) keeps its type."""

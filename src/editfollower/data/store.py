@@ -22,7 +22,6 @@ import io
 import json
 import os
 import re
-import tempfile
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -31,8 +30,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from editfollower.core import files
 from editfollower.core.errors import DataError, SchemaError
-from editfollower.core.files import atomic_write
+from editfollower.core.files import LOCK_NAME, atomic_write
 from editfollower.core.types import Event
 from editfollower.data.common import Criteria
 from editfollower.data.plausibility import check_events
@@ -318,41 +318,35 @@ def part_files(directory: str | Path) -> list[Path]:
 def check_output(path: str | Path, parts: bool) -> Path:
     """Refuse an output that cannot be written, before any input is read; create its folder.
 
+    The store's own cases, then :func:`editfollower.core.files.check_output` (a device, FIFO or socket, a parent
+    that is a file, a folder that cannot be written), for the store and its skipped-file table.
+
     Args:
         path: the store file, or (``parts``) the parts directory.
         parts: whether ``path`` is to be a parts directory.
 
     Raises:
         DataError: naming ``path``: a directory where a file is wanted (or a foreign directory where parts are
-            wanted), a file where a directory is wanted, a parent that is a file, or a folder that cannot be
-            written.
+            wanted), a file where a directory is wanted, a parent that is a file, a folder that cannot be
+            written, or a path that is no regular file or folder.
     """
     text = str(path)
     path = Path(path)
     if parts:
         if path.is_file():
             raise DataError("is a file, not a parts directory (drop --parts to write a single store file)", path)
-        if path.is_dir() and not is_parts_directory(path) and any(path.iterdir()):
+        if path.is_dir() and not is_parts_directory(path) and any(p.name != LOCK_NAME for p in path.iterdir()):
             raise DataError(
                 "is a directory of other files, not an editfollower parts directory: name a new or empty one", path
             )
-        folder = path
+        names = [MANIFEST_NAME, PARTS_SKIPPED_NAME]
+        files.check_output(path, "dir", files=names, create=True)
     else:
         if path.is_dir() or text.endswith(("/", os.sep)):
             hint = "resume it with --parts" if is_parts_directory(path) else "name a .parquet file, or add --parts"
             raise DataError(f"is a directory ({hint})", path)
-        folder = path.parent
-    for ancestor in [folder, *folder.parents]:
-        if ancestor.exists():
-            if not ancestor.is_dir():
-                raise DataError(f"cannot write here: {ancestor} is a file, not a directory", path)
-            break
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as error:
-        raise DataError(f"cannot write here ({error.strerror or error})", path) from None
+        files.check_output(path, "file", create=True)
+        files.check_output(skipped_table_path(path, parts=False), "file")
     return path
 
 
