@@ -247,9 +247,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     check_fleet(len(_factors(args.psi, "--psi")) if args.psi else 3, args.platoon)  # before any work
     out = check_output(args.out, "dir")
-    conditioned = load_checkpoint(args.checkpoint).config.conditioned  # a bad checkpoint fails here, clearly
-    factors = _factors(args.psi, "--psi") if args.psi else ((0.5, 1.0, 1.5) if conditioned else None)
     with output_lock(out):
+        conditioned = load_checkpoint(args.checkpoint).config.conditioned  # a bad checkpoint fails here, clearly
+        factors = _factors(args.psi, "--psi") if args.psi else ((0.5, 1.0, 1.5) if conditioned else None)
         paths = simulate_command(
             args.checkpoint,
             args.lead,
@@ -417,8 +417,9 @@ def _checked_run_dir(out: str) -> Path:
     from editfollower.training.run_dir import CONFIG_FILE, RUN_FILES
 
     names = (*RUN_FILES, CONFIG_FILE)
-    check_output(Path(out) / "baseline", "dir", files=names)
-    return check_output(out, "dir", files=names)
+    checked = check_output(out, "dir", files=names)
+    check_output(checked / "baseline", "dir", files=names)  # a preset's warm start trains its baseline there
+    return checked
 
 
 def _train_and_say(run: Any, events: list, out: Path, resume: bool, quiet: bool) -> None:

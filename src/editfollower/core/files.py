@@ -53,7 +53,9 @@ def check_output(
     path = Path(path)
     existing = _stat(path)
     if existing is not None and not (stat.S_ISREG(existing.st_mode) or stat.S_ISDIR(existing.st_mode)):
-        raise OutputError(f"is a {_file_type(existing.st_mode)}, not a regular {kind}: it is never replaced", path)
+        raise OutputError(
+            f"is a {_file_type(existing.st_mode)}, neither a regular file nor a directory: never replaced", path
+        )
     if kind == "file":
         if (existing is not None and stat.S_ISDIR(existing.st_mode)) or text.endswith(("/", os.sep)):
             raise OutputError("is a directory: name a file", path)
