@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import signal
 import socket
@@ -247,6 +248,26 @@ def test_a_second_writer_to_one_folder_is_refused_at_once(verb, tmp_path, spot, 
         assert time.perf_counter() - start < 5
     assert f"(pid {os.getpid()})" in line
     assert tree(tmp_path) == {}, "the lock's folder and file are removed when it ends"
+
+
+def test_two_parts_extractions_into_one_folder_race_cleanly(tmp_path):
+    """Two real processes: the second is refused at once, or (started after the first ended) resumes it."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src"), "OMP_NUM_THREADS": "1"}
+    argv = [sys.executable, "-m", "editfollower.cli", "extract", "fhwa", "bundled", "--parts", "-o", "parts", "-q"]
+    runs = [subprocess.Popen(argv, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    try:
+        ends = [(run.wait(timeout=60), run.stderr.read()) for run in runs]
+    finally:
+        for run in runs:
+            run.kill()
+            run.wait(timeout=10)
+            run.stderr.close()
+    assert all("Traceback" not in err for _, err in ends), ends
+    assert sorted(status for status, _ in ends) in ([0, 0], [0, 2]), ends
+    for status, err in ends:
+        held = r"error: parts: another editfollower process( \(pid \d+\))? is writing here now: .*"
+        assert status == 0 or re.fullmatch(held, err.strip()), err
+    assert not (tmp_path / "parts" / LOCK_NAME).exists()
 
 
 def test_a_second_single_file_extraction_to_one_store_is_refused(tmp_path, capsys):
