@@ -314,6 +314,25 @@ def test_a_lock_of_a_killed_process_is_taken_over(tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+@pytest.mark.parametrize("plant", ["fifo", "dir", "link"])
+def test_a_planted_lock_file_is_refused_not_followed(plant, tmp_path, spot, capsys):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    lock = folder / LOCK_NAME
+    {"fifo": os.mkfifo, "dir": os.mkdir, "link": lambda p: os.symlink(spot / "afile", p)}[plant](lock)
+    argv = argv_for(DIR_VERBS, "train", str(folder), spot)
+    refused(argv, capsys, lock, "cannot write here" if plant != "fifo" else "is not a regular file", tmp_path)
+    assert (spot / "afile").read_text() == "mine"
+
+
+def test_a_link_loop_and_a_trailing_slash_are_clean_errors(tmp_path, spot, capsys):
+    os.symlink(tmp_path / "loop", tmp_path / "loop")
+    store = str(spot / "events.parquet")
+    refused(["info", store, "--json", str(tmp_path / "loop")], capsys, tmp_path / "loop", "cannot be checked", tmp_path)
+    bad = f"{tmp_path}/new.json/"
+    refused(["evaluate", MODEL, store, "--json", bad], capsys, bad, "is a directory: name a file", tmp_path)
+
+
 def test_atomic_write_never_replaces_what_is_not_a_regular_file(spot):
     before = tree(spot)
     for name, problem in [*SPECIAL.items(), ("adir", "is a directory")]:

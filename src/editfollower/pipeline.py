@@ -32,7 +32,7 @@ from typing import Any
 from editfollower import __version__
 from editfollower.bundled import bundled
 from editfollower.core.errors import EditFollowerError
-from editfollower.core.files import atomic_write
+from editfollower.core.files import atomic_write, check_output
 from editfollower.data import Criteria, load_events
 from editfollower.data.split import assign_splits
 from editfollower.data.store import read_events, write_events
@@ -211,8 +211,7 @@ def run_pipeline(
     job = main_job().job
     seeds = job["seeds"] if seeds is None else seeds
     budget_minutes = job["budget_minutes"] if budget_minutes is None else budget_minutes
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output(out, "dir", create=True)
     workers = workers or default_workers()
     if seeds < 1:
         raise EditFollowerError(f"--seeds must be at least 1, got {seeds}")

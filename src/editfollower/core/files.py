@@ -58,7 +58,7 @@ def check_output(
         )
     if kind == "file":
         if (existing is not None and stat.S_ISDIR(existing.st_mode)) or text.endswith(("/", os.sep)):
-            raise OutputError("is a directory: name a file", path)
+            raise OutputError("is a directory: name a file", text)  # as given: "out.json/" names a folder
         folder = path.parent
     else:
         if existing is not None and not stat.S_ISDIR(existing.st_mode):
@@ -134,7 +134,14 @@ def output_lock(folder: str | Path, *, name: str = LOCK_NAME, shared: bool = Fal
 def _lock(path: Path, folder: Path, shared: bool) -> int:
     """An open descriptor of ``path`` holding the flock; the file it holds is the one at ``path`` now."""
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            # no link followed, no FIFO waited on: a lock file planted as either is refused below
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+        except OSError as error:
+            raise OutputError(f"cannot write here ({error.strerror or error})", path) from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise OutputError("is not a regular file: it cannot be the lock of this folder; remove it", path)
         try:
             fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except OSError:

@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 
 from editfollower.core.discourtesy import UNITS
 from editfollower.core.errors import DataError, EditFollowerError
-from editfollower.core.files import atomic_write
+from editfollower.core.files import atomic_write, check_output
 from editfollower.core.types import Event
 from editfollower.evaluation.metrics import FACTORS
 from editfollower.experiments.control_analysis import (
@@ -103,13 +103,14 @@ def run_controllability(
 
     Raises:
         DataError / EditFollowerError: a missing or corrupt checkpoint (named), a baseline given as a file, an
-        unknown or empty split.
+        unknown or empty split, an output folder that cannot be written.
     """
     factors = check_factors(factors)
     if split not in EVAL_SPLITS:
         raise EditFollowerError(f"unknown split {split!r}; splits: {', '.join(EVAL_SPLITS)}")
     if not events:
         raise DataError("no events given")
+    check_output(out, "dir")  # before any checkpoint is read
     loaded, skipped = find_checkpoints(checkpoints)
     labels = unique_labels(loaded)
     fingerprint = dataset_fingerprint(events)

@@ -25,7 +25,7 @@ from editfollower.control.sim.profiles import LeadProfile, parse_lead
 from editfollower.control.sim.simulate import WARMUP_S, SimResult, check_fleet, simulate, string_stability
 from editfollower.core.discourtesy import UNITS
 from editfollower.core.errors import EditFollowerError
-from editfollower.core.files import atomic_write
+from editfollower.core.files import atomic_write, check_output
 from editfollower.core.types import Event
 from editfollower.models.checkpoint import load_checkpoint
 
@@ -294,9 +294,11 @@ def simulate_command(
 
     Raises:
         EditFollowerError: too many vehicles (:func:`~editfollower.control.sim.simulate.check_fleet`, before the
-        checkpoint is read), a bad checkpoint, lead spec or psi factor.
+        checkpoint is read), an output folder that cannot be written (:func:`~editfollower.core.files.check_output`,
+        as early), a bad checkpoint, lead spec or psi factor.
     """
     check_fleet(1 if psi_factors is None else len(psi_factors), platoon)
+    out = check_output(out, "dir")  # before the checkpoint is read or anything simulated
     ck = load_checkpoint(checkpoint)
     config = SafetyConfig() if safety is True else None if safety is False else safety
     follower = Follower.load(ck, safety=config)
@@ -308,7 +310,6 @@ def simulate_command(
     result = simulate(
         follower, profile, factors=psi_factors, platoon_size=platoon, warmup_s=warmup_s, progress=progress
     )
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(result)
     summary["checkpoint"] = str(checkpoint)
