@@ -204,6 +204,15 @@ def test_an_output_that_is_its_input_is_refused(spot, capsys):
     refused(["report", str(spot / "adir"), "-o", str(md), "--markdown", str(md)], capsys, md, "also the output", spot)
 
 
+@pytest.mark.parametrize("verb", ["train", "benchmark", "controllability"])
+def test_a_run_folder_inside_its_parts_directory_is_refused(verb, tmp_path, spot, capsys):
+    parts = tmp_path / "parts"
+    assert run_cli(["extract", "fhwa", "bundled", "--parts", "-o", str(parts), "--quiet"], capsys)[0] == 0
+    out = parts / "run"
+    argv = [str(parts) if a.endswith("events.parquet") else a for a in argv_for(DIR_VERBS, verb, str(out), spot)]
+    refused(argv, capsys, out, f"is inside the input folder {parts}", tmp_path)
+
+
 @pytest.fixture
 def input_folder(tmp_path) -> Path:
     """Two FHWA pairs in a folder of their own (an input a rerun reads again)."""

@@ -232,6 +232,7 @@ def cmd_controllability(args: argparse.Namespace) -> int:
         if not checkpoint.exists():
             raise EditFollowerError(f"{given}: no such checkpoint file or directory")
     out = check_output(args.out, "dir")
+    check_outputs_apart([out], [args.events])
     with output_lock(out):
         events = _read_store(args.events)
         result = run_controllability(checkpoints, events, out, factors=factors, split=args.split)
@@ -395,7 +396,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     _check_architecture(args.model, settings)
     if metric is None and settings.get("model", {}).get("knob_branch"):
         raise EditFollowerError("--knob-branch is the knob of an Edit_ model: give --courtesy a psi metric")
-    out = _checked_run_dir(args.out)
+    out = _checked_run_dir(args.out, args.events)
     resolved = resolve(
         args.model, metric, settings, preset=_chosen_preset(args), baseline=str(out / "baseline" / "model.pt")
     )
@@ -412,12 +413,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _checked_run_dir(out: str) -> Path:
-    """``train --out``: a folder whose run files (and its baseline's) can be written, checked before any work."""
+def _checked_run_dir(out: str, events: str) -> Path:
+    """``train --out``: a folder whose run files (and its baseline's) can be written, outside the ``events``
+    store, checked before any work."""
     from editfollower.training.run_dir import CONFIG_FILE, RUN_FILES
 
     names = (*RUN_FILES, CONFIG_FILE)
     checked = check_output(out, "dir", files=names)
+    check_outputs_apart([checked], [events])
     check_output(checked / "baseline", "dir", files=names)  # a preset's warm start trains its baseline there
     return checked
 
@@ -492,6 +495,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
         raise EditFollowerError("--knob-only trains the psi weights of a warm start: give --warm-start too")
     _set_threads(args.threads)
     shard = _shard(args.shard) if args.shard else None
+    check_outputs_apart([out], [args.events])
     with _benchmark_lock(out, shard):
         _benchmark(args, out, models, metrics, settings, shared, shard)
     return 0
