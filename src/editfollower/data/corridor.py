@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
+from editfollower.core.errors import DataError
 from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs
 
@@ -35,6 +37,15 @@ MAX_HEADING_DIFF = 20.0  # [deg]
 MAX_FILL_GAP = 1.0  # [s]
 #: Pairs (follower, candidate) evaluated at once; bounds the memory of the vectorised search.
 _CHUNK_PAIRS = 250_000  # about 1 MB per float32 array: cache-sized
+#: Longest frame grid of one recording [frames]: 10 min at 10 Hz. Waymo segments last about 20 s and Motion
+#: scenarios 9.1 or 20 s; a longer clock is a corrupt one, and every (A, T) array of :class:`Tracks` is this long.
+MAX_FRAMES = 6000
+#: Most cells (vehicles times frames) of one recording's grid: each is a few (A, T) float arrays of
+#: :class:`Tracks` and of the leader search. A recording holds hundreds of vehicles over hundreds of frames.
+MAX_CELLS = 4_000_000
+#: Most vehicles observed in one frame: the leader search compares every pair of them, so its work and memory
+#: grow with the square. A sensor sees a few hundred vehicles at most.
+MAX_VEHICLES_PER_FRAME = 2000
 
 
 @dataclass(frozen=True)
@@ -67,6 +78,47 @@ class Tracks:
     def shape(self) -> tuple[int, int]:
         """(A, T): vehicles and frames."""
         return self.valid.shape
+
+
+def check_grid(n_agents: int, n_frames: int, path: str | Path, where: str = "") -> None:
+    """Refuse a recording whose grid of ``n_agents`` vehicles by ``n_frames`` frames exceeds the stated limits
+    (:data:`MAX_FRAMES`, :data:`MAX_CELLS`), before any (A, T) array is allocated.
+
+    Raises:
+        DataError: naming the file (and ``where``: the record) and the limit.
+    """
+    prefix = f"{where}: " if where else ""
+    if n_frames > MAX_FRAMES:
+        raise DataError(
+            f"{prefix}the frames span {n_frames} time steps, more than the {MAX_FRAMES} of the longest recording "
+            "this loader reads (a corrupt clock?)",
+            path,
+        )
+    if n_agents * n_frames > MAX_CELLS:
+        raise DataError(
+            f"{prefix}{n_agents} vehicles over {n_frames} frames make {n_agents * n_frames} samples, more than the "
+            f"{MAX_CELLS} one recording may hold (a crafted file?)",
+            path,
+        )
+
+
+def check_crowd(valid: np.ndarray, path: str | Path, where: str = "") -> None:
+    """Refuse a recording with more than :data:`MAX_VEHICLES_PER_FRAME` vehicles observed in one frame.
+
+    Args:
+        valid: (A, T) True where a vehicle is observed.
+
+    Raises:
+        DataError: naming the file (and ``where``), the frame and the limit.
+    """
+    counts = valid.sum(axis=0) if valid.size else np.zeros(1, dtype=np.int64)
+    if counts.max() > MAX_VEHICLES_PER_FRAME:
+        frame = int(np.argmax(counts))
+        raise DataError(
+            f"{where + ': ' if where else ''}frame {frame} holds {int(counts[frame])} vehicles, more than the "
+            f"{MAX_VEHICLES_PER_FRAME} a recording may hold in one frame (a crafted file?)",
+            path,
+        )
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -108,9 +160,15 @@ def find_leaders(
     cos32, sin32 = np.cos(h).astype(np.float32), np.sin(h).astype(np.float32)
     active_agents = max(2, int(valid.sum(axis=0).max()))
     chunk = max(1, _CHUNK_PAIRS // (active_agents * active_agents))
-    for t0 in range(0, n_frames, chunk):
+    t0 = 0
+    while t0 < n_frames:
         cols = slice(t0, min(t0 + chunk, n_frames))
         active = np.flatnonzero(valid[:, cols].any(axis=1))  # vehicles seen in these frames
+        # Vehicles that come and go make the chunk's vehicles many more than one frame's: shrink it to the budget.
+        while cols.stop - t0 > 1 and (cols.stop - t0) * len(active) ** 2 > _CHUNK_PAIRS:
+            cols = slice(t0, t0 + max(1, min((cols.stop - t0) // 2, _CHUNK_PAIRS // len(active) ** 2)))
+            active = np.flatnonzero(valid[:, cols].any(axis=1))
+        t0 = cols.stop
         if len(active) < 2:
             continue
         x, y, c, s, ok = (a[active, cols].T for a in (x32, y32, cos32, sin32, valid))  # (C, A_active)

@@ -27,6 +27,14 @@ Security: an object array is stored with pickle, and a pickle may name any Pytho
 This loader never lets it: it reads object arrays with :class:`ArrayUnpickler`, which admits only NumPy's array,
 dtype and scalar reconstruction (:data:`PICKLE_GLOBALS`), so every release of this format loads and a file that
 asks for anything else (a crafted pickle) is refused before anything runs. Plain numeric arrays never use pickle.
+Each admitted callable builds its value from the file's own bytes (:data:`PICKLE_BUILDERS`): an array is an empty
+``_reconstruct`` filled by ``__setstate__`` with its data, a scalar needs its bytes, and NumPy's ``ndarray``
+constructor, which hands out uninitialised memory of any declared shape, is never called.
+
+Memory: what a file may make this loader allocate is bounded by its size. A numeric array's header shape is
+checked against the bytes that follow it; an object array's entries must each be a (T, 4) table of numbers, and
+together they may hold at most :data:`MAX_EXPANSION` times the file's bytes (pickle's memo can repeat one entry
+or row any number of times for two bytes each, so a small file could otherwise declare terabytes).
 """
 
 from __future__ import annotations
@@ -53,7 +61,8 @@ NPY_MAGIC = b"\x93NUMPY"
 NPY_VERSIONS = ((1, 0), (2, 0), (3, 0))
 #: The only globals an object array's pickle may name: NumPy's reconstruction of arrays, dtypes and scalars (both
 #: spellings: NumPy 2 moved ``numpy.core`` to ``numpy._core``), and the builtins of plain containers of numbers
-#: (``_codecs.encode`` rebuilds bytes in protocol-2 pickles). None of them runs code that the file chooses.
+#: (``_codecs.encode`` rebuilds bytes in protocol-2 pickles). None of them runs code that the file chooses, and
+#: each is resolved to its entry in :data:`PICKLE_BUILDERS`.
 PICKLE_GLOBALS: dict[str, frozenset[str]] = {
     "numpy": frozenset({"ndarray", "dtype"}),
     "numpy.core.multiarray": frozenset({"_reconstruct", "scalar"}),
@@ -63,6 +72,11 @@ PICKLE_GLOBALS: dict[str, frozenset[str]] = {
     "builtins": frozenset({"complex", "set", "frozenset"}),
     "_codecs": frozenset({"encode"}),
 }
+#: Most memory [bytes] an object array's entries may take as float64, per byte of the file. A real release
+#: stores every number once (8 bytes of array data, or a 9-byte pickled float); float16 entries widen four times.
+MAX_EXPANSION = 4
+#: Spellings of the one encoding a protocol-2 pickle rebuilds bytes with (``_codecs.encode(text, "latin1")``).
+_LATIN1 = frozenset({"latin1", "latin-1", "iso-8859-1", "iso8859-1", "l1"})
 
 
 def discover(path: Path) -> list[Path]:
@@ -82,13 +96,83 @@ class RefusedGlobal(pickle.UnpicklingError):
     """A pickle named a global outside :data:`PICKLE_GLOBALS`."""
 
 
+class NotFromData(pickle.UnpicklingError):
+    """An allowed global was called in a way that would not build its value from the file's bytes."""
+
+
+class _ArrayType:
+    """What the name ``numpy.ndarray`` resolves to: only a marker for ``_reconstruct``, never called.
+
+    ``ndarray(shape)`` returns uninitialised memory of the declared shape; a pickle names the type only as the
+    first argument of ``_reconstruct``, and calling it (REDUCE or NEWOBJ) fails on this marker.
+    """
+
+    def __repr__(self) -> str:
+        return "numpy.ndarray"
+
+
+ARRAY_TYPE = _ArrayType()
+
+
+def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
+    """NumPy's array reconstruction, for an empty array only: ``__setstate__`` then fills it from the file."""
+    if subtype is not ARRAY_TYPE:
+        raise NotFromData(f"_reconstruct of {subtype!r}, not numpy.ndarray")
+    if not isinstance(shape, tuple) or not all(isinstance(n, int) for n in shape) or math.prod(shape) != 0:
+        raise NotFromData(f"_reconstruct with shape {shape!r}: an array not filled from the file's bytes")
+    return _numpy_global("numpy.core.multiarray", "_reconstruct")(np.ndarray, shape, dtype)
+
+
+def _scalar(dtype: Any, *data: Any) -> Any:
+    """NumPy's scalar reconstruction, only from the scalar's own bytes (no bytes would give a zeroed scalar)."""
+    if not isinstance(dtype, np.dtype) or len(data) != 1:
+        raise NotFromData("scalar without its data")
+    if not dtype.hasobject and not (isinstance(data[0], bytes) and len(data[0]) == dtype.itemsize):
+        raise NotFromData(f"scalar of {dtype} from {type(data[0]).__name__} data of the wrong size")
+    return _numpy_global("numpy.core.multiarray", "scalar")(dtype, *data)
+
+
+def _encode(text: Any, encoding: Any = "latin1") -> bytes:
+    """``_codecs.encode`` as protocol-2 pickles use it: text to bytes in latin-1, one byte per character."""
+    if not isinstance(text, str) or not isinstance(encoding, str) or encoding.lower() not in _LATIN1:
+        raise NotFromData(f"_codecs.encode with encoding {encoding!r}")
+    return text.encode("latin1")
+
+
+def _numpy_global(module: str, name: str) -> Any:
+    """``module.name`` of this NumPy (NumPy 2 spells ``numpy.core`` as ``numpy._core``; the old one warns)."""
+    import importlib
+
+    for spelling in ("numpy._core." + module.split(".")[-1], module):
+        try:
+            return getattr(importlib.import_module(spelling), name)
+        except (ImportError, AttributeError):
+            continue
+    raise RefusedGlobal(f"{module}.{name}")
+
+
+#: What each name of :data:`PICKLE_GLOBALS` resolves to (by its last component: the spellings share one entry);
+#: None: NumPy's own callable, which builds from the data it is given (``dtype``, ``_frombuffer``: a view of
+#: bytes of the file, reshaped only to their size) or a builtin container of numbers.
+PICKLE_BUILDERS: dict[str, Any] = {
+    "ndarray": ARRAY_TYPE,
+    "_reconstruct": _reconstruct,
+    "scalar": _scalar,
+    "encode": _encode,
+}
+
+
 class ArrayUnpickler(pickle.Unpickler):
-    """An unpickler that resolves only :data:`PICKLE_GLOBALS`, so loading can build arrays but never run code."""
+    """An unpickler that resolves only :data:`PICKLE_GLOBALS`, each to a builder that reads the file's data, so
+    loading can build arrays but never run code or hand out uninitialised memory."""
 
     def find_class(self, module: str, name: str) -> Any:
-        """The allowed global ``module.name``, under the spelling this NumPy has; anything else is refused."""
+        """The allowed global ``module.name`` (its :data:`PICKLE_BUILDERS` entry, else the callable under the
+        spelling this NumPy has); anything else is refused."""
         if name not in PICKLE_GLOBALS.get(module, ()):
             raise RefusedGlobal(f"{module}.{name}")
+        if name in PICKLE_BUILDERS:
+            return PICKLE_BUILDERS[name]
         spellings = [module]
         if module.startswith("numpy.core."):  # NumPy 2 spelling first: the old one warns there
             spellings.insert(0, "numpy._core." + module[len("numpy.core.") :])
@@ -125,6 +209,12 @@ def read_array(path: Path) -> np.ndarray:
             shape, _, dtype = read_header(file)
             if dtype.hasobject:
                 array = ArrayUnpickler(file, encoding="latin1").load()
+                if isinstance(array, np.ndarray) and array.shape != tuple(shape):
+                    raise DataError(
+                        f"cannot read as a .npy array (the header declares shape {tuple(shape)}, the data holds "
+                        f"{array.shape})",
+                        path,
+                    )
             else:
                 needed = math.prod(shape) * dtype.itemsize
                 available = path.stat().st_size - file.tell()
@@ -143,6 +233,18 @@ def read_array(path: Path) -> np.ndarray:
             "could run code (a crafted file?)",
             path,
         ) from None
+    except NotFromData as error:
+        raise DataError(
+            f"refused: the object array's pickle calls {error}, which does not build an array from the file's own "
+            "bytes (uninitialised memory or a crafted file?)",
+            path,
+        ) from None
+    except MemoryError:  # a pickle's counted opcode (bytes, a string) declares its length; the unpickler allocates it
+        raise DataError(
+            "cannot read as a .npy array: its pickle declares an object larger than the memory available, far "
+            f"beyond the file's {path.stat().st_size} bytes (a crafted or damaged file)",
+            path,
+        ) from None
     except Exception as error:  # a damaged header or pickle raises many types; the unpickler runs no foreign code
         raise DataError(f"cannot read as a .npy array ({type(error).__name__}: {error})", path) from None
     if not isinstance(array, np.ndarray):
@@ -155,16 +257,22 @@ def split_entries(array: np.ndarray, path: Path) -> tuple[list[np.ndarray], floa
     if array.dtype == object:
         if array.ndim != 1:
             raise DataError(f"an object array must be 1-D (one event per entry), got shape {array.shape}", path)
+        budget = MAX_EXPANSION * path.stat().st_size  # [bytes] of float64 the entries may take
         entries = []
         for k, entry in enumerate(array):
+            rows = entry_rows(entry, k, path)
+            budget -= rows * len(COLUMNS) * 8
+            if budget < 0:
+                raise DataError(
+                    f"the entries up to entry {k} hold more numbers than the file's {path.stat().st_size} bytes can "
+                    f"store ({MAX_EXPANSION} bytes of float64 per byte at most): one entry or row repeated by "
+                    "reference (a crafted file?)",
+                    path,
+                )
             try:
                 values = np.asarray(entry, dtype=np.float64)
             except (TypeError, ValueError):
                 raise DataError(f"entry {k} is not a numeric array ({type(entry).__name__})", path) from None
-            if values.ndim != 2:
-                raise DataError(f"entry {k} has shape {values.shape}, expected (T, 4)", path)
-            if values.shape[1] != 4:
-                raise DataError(f"entry {k} has {values.shape[1]} columns, expected 4 ({', '.join(COLUMNS)})", path)
             entries.append(values)
         default_dt = DT_OBJECT
     elif array.ndim == 3 and np.issubdtype(array.dtype, np.number):
@@ -185,6 +293,34 @@ def split_entries(array: np.ndarray, path: Path) -> tuple[list[np.ndarray], floa
     if not entries:
         raise DataError("holds no events (empty array)", path)
     return entries, default_dt
+
+
+def entry_rows(entry: Any, k: int, path: Path) -> int:
+    """The number of rows T of object-array entry ``k``, checked to be a (T, 4) table before it is converted.
+
+    Checked on the structure, not through ``np.asarray``, which would first allocate whatever nesting the entry
+    declares (a list of a thousand references to a list of a thousand references... is a few kB of pickle).
+
+    Raises:
+        DataError: naming the entry, when it is not a (T, 4) array or a sequence of rows of four numbers.
+    """
+    columns = f"expected 4 ({', '.join(COLUMNS)})"
+    if isinstance(entry, np.ndarray):
+        if entry.ndim != 2:
+            raise DataError(f"entry {k} has shape {entry.shape}, expected (T, 4)", path)
+        if entry.shape[1] != 4:
+            raise DataError(f"entry {k} has {entry.shape[1]} columns, {columns}", path)
+        return entry.shape[0]
+    if not isinstance(entry, (list, tuple)):
+        raise DataError(f"entry {k} is not a numeric array ({type(entry).__name__})", path)
+    for row in entry:
+        if not isinstance(row, (list, tuple, np.ndarray)) or (isinstance(row, np.ndarray) and row.ndim != 1):
+            raise DataError(f"entry {k} has a row that is not 4 numbers ({type(row).__name__}), expected (T, 4)", path)
+        if len(row) != 4:
+            raise DataError(f"entry {k} has a row of {len(row)} values, {columns}", path)
+        if not all(isinstance(x, (int, float, np.number)) for x in row):
+            raise DataError(f"entry {k} has a row holding something other than numbers, expected (T, 4)", path)
+    return len(entry)
 
 
 def validate(

@@ -9,7 +9,9 @@ A TFRecord file is a sequence of records, each framed as
 
 with ``masked_crc(c) = ((c >> 15) | (c << 17)) + 0xa282ead8`` (mod 2^32) over CRC-32C (Castagnoli). Waymo's files
 are uncompressed; a GZIP-compressed file (TensorFlow's ``compression_type="GZIP"``) is recognised by its magic
-bytes and read transparently.
+bytes and read transparently. A record's declared length is checked before its data are read: against the file's
+size when it is uncompressed, and always against :data:`MAX_RECORD_BYTES`; a compressed stream is read in chunks,
+so memory follows the bytes actually there.
 
 The CRC comes from the ``google-crc32c`` package (a C extension) when it is installed (``pip install
 'editfollower[waymo]'``); otherwise a pure-Python table implementation is used, with a warning: it is hundreds of
@@ -38,6 +40,12 @@ _HEADER = struct.Struct("<QI")  # length, masked crc of the length
 _FOOTER = struct.Struct("<I")  # masked crc of the data
 _GZIP_MAGIC = b"\x1f\x8b"
 _CASTAGNOLI = 0x82F63B78  # CRC-32C polynomial, bit-reflected
+#: Largest record [bytes] a file may declare. A Waymo perception Frame with its camera images and range images
+#: is a few megabytes, a Motion Scenario well under one; a larger length field is a damaged or crafted header.
+MAX_RECORD_BYTES = 256 * 2**20
+#: Bytes read at a time from a compressed stream, whose size is unknown until it ends: memory follows the data
+#: actually there, never the length a header declares.
+_READ_CHUNK = 2**22
 
 
 @functools.cache
@@ -138,7 +146,13 @@ def iter_records(path: str | Path, *, check_crc: bool = True) -> Iterator[bytes]
                         "(an interrupted download?)",
                         path,
                     )
-                data = handle.read(length)
+                if length > MAX_RECORD_BYTES:
+                    raise DataError(
+                        f"record {index} declares {length} data bytes, more than the {MAX_RECORD_BYTES} of the "
+                        "largest record this reader accepts (a damaged or crafted length header)",
+                        path,
+                    )
+                data = handle.read(length) if size is not None else _read_bounded(handle, length)
                 footer = handle.read(_FOOTER.size)
                 if len(data) < length or len(footer) < _FOOTER.size:
                     raise DataError(f"record {index} is truncated: the file ends inside its data", path)
@@ -148,6 +162,18 @@ def iter_records(path: str | Path, *, check_crc: bool = True) -> Iterator[bytes]
                 index += 1
         except (EOFError, gzip.BadGzipFile, zlib.error) as error:
             raise DataError(f"record {index}: compressed stream is damaged or truncated ({error})", path) from None
+
+
+def _read_bounded(handle: BinaryIO, length: int) -> bytes:
+    """Up to ``length`` bytes of ``handle``, read in chunks: fewer when the stream ends first."""
+    chunks, left = [], length
+    while left > 0:
+        chunk = handle.read(min(left, _READ_CHUNK))
+        if not chunk:
+            break
+        chunks.append(chunk)
+        left -= len(chunk)
+    return b"".join(chunks)
 
 
 def write_records(path: str | Path, records: Iterable[bytes]) -> int:

@@ -29,7 +29,10 @@ Vehicles:
   an estimate like the labels': a frame where it spikes is an invalid sample of the SDC.
 
 Frames are put on a 0.1 s grid from ``timestamp_micros``: consecutive frames must be a whole number of periods
-apart within 25 ms (else a :class:`DataError`, as are two frames on one step); a missing frame is a gap.
+apart within 25 ms (else a :class:`DataError`, as are two frames on one step); a missing frame is a gap. The
+grid is bounded before it is built (:func:`editfollower.data.corridor.check_grid`: a clock spanning more than
+10 minutes, or more vehicles and frames than a recording holds, is a corrupt file), and so are the vehicles of
+one frame, which the leader search compares pairwise (:func:`~editfollower.data.corridor.check_crowd`).
 Leaders: the corridor rule of :mod:`editfollower.data.corridor`.
 """
 
@@ -44,7 +47,16 @@ import numpy as np
 from editfollower.core.errors import DataError
 from editfollower.core.types import Event
 from editfollower.data.common import Criteria, list_files, require_finite
-from editfollower.data.corridor import MAX_FILL_GAP, MAX_HEADING_DIFF, MAX_LATERAL_OFFSET, Tracks, extract_events
+from editfollower.data.corridor import (
+    MAX_FILL_GAP,
+    MAX_FRAMES,
+    MAX_HEADING_DIFF,
+    MAX_LATERAL_OFFSET,
+    Tracks,
+    check_crowd,
+    check_grid,
+    extract_events,
+)
 from editfollower.data.plausibility import acceleration_spikes, check_events, check_plausible
 from editfollower.data.tfrecord import PATTERNS, iter_records
 from editfollower.data.waymo_protos import LABEL_TYPE_VEHICLE, parse
@@ -140,6 +152,13 @@ def frame_grid(time: np.ndarray, path: Path, where: str = "", dt: float = DT) ->
     """
     prefix = f"{where}: " if where else ""
     require_finite(time, f"{prefix}timestamp", path)
+    span = float(time.max() - time.min()) if len(time) else 0.0
+    if span > (MAX_FRAMES - 1) * dt + GRID_TOLERANCE:  # before the grid, whose arrays are this long
+        raise DataError(
+            f"{prefix}timestamps span {span:.6g} s, longer than the {(MAX_FRAMES - 1) * dt:g} s of the longest "
+            f"recording this loader reads ({MAX_FRAMES} frames at {1 / dt:g} Hz): a corrupt clock?",
+            path,
+        )
     order = np.argsort(time, kind="stable")
     step = np.diff(time[order])
     periods = np.round(step / dt).astype(np.int64)
@@ -188,6 +207,7 @@ def segment_tracks(segment: dict[str, Any], path: Path, sdc_length: float, sdc_c
     for name in ("center", "length", "heading"):
         require_finite(segment[name], f"laser_labels.box.{name}", path)
     ids, label_row = np.unique(segment["label_id"].astype(str), return_inverse=True)
+    check_grid(len(ids) + 1, n_frames, path)
     if SDC_ID in ids:
         raise DataError(f"a laser label has the id {SDC_ID!r}, which this loader reserves for the SDC", path)
     record = segment["label_frame"]
@@ -229,6 +249,7 @@ def segment_tracks(segment: dict[str, Any], path: Path, sdc_length: float, sdc_c
     x[0, cols], y[0, cols] = sdc["center"][:, 0], sdc["center"][:, 1]
     yaw[0, cols], v[0, cols], a[0, cols] = sdc["heading"], sdc["speed"], np.where(sdc_spike, np.nan, sdc["accel"])
     valid[0, cols] = ~sdc_spike
+    check_crowd(valid, path)
     return Tracks(
         ids=np.concatenate([[SDC_ID], ids]).astype(object),
         x=x,

@@ -11,7 +11,8 @@ Tracks of type ``TYPE_VEHICLE`` (the SDC's track included) are the vehicles; the
 ``(velocity_x, velocity_y)`` in the same frame, and ``valid``; states with ``valid`` False hold placeholder
 values and are never used. Speed is the velocity's component along the heading, clipped at 0; the length of a
 vehicle is the median over its valid states. The source has no accelerations: the events' are NaN. Leaders:
-the corridor rule of :mod:`editfollower.data.corridor`.
+the corridor rule of :mod:`editfollower.data.corridor`. A scenario's time span, its vehicles times frames and the
+vehicles of one frame are checked against that module's stated limits before anything is allocated for them.
 """
 
 from __future__ import annotations
@@ -26,7 +27,15 @@ import numpy as np
 from editfollower.core.errors import DataError
 from editfollower.core.types import Event
 from editfollower.data.common import Criteria, list_files
-from editfollower.data.corridor import MAX_FILL_GAP, MAX_HEADING_DIFF, MAX_LATERAL_OFFSET, Tracks, extract_events
+from editfollower.data.corridor import (
+    MAX_FILL_GAP,
+    MAX_HEADING_DIFF,
+    MAX_LATERAL_OFFSET,
+    Tracks,
+    check_crowd,
+    check_grid,
+    extract_events,
+)
 from editfollower.data.plausibility import check_events, check_plausible
 from editfollower.data.tfrecord import PATTERNS, iter_records
 from editfollower.data.waymo import frame_grid
@@ -64,10 +73,12 @@ def scenario_tracks(scenario: Any, path: Path, index: int) -> Tracks:
     if len(set(ids)) != len(ids):
         raise DataError(f"{label}: two tracks share one id", path)
     n_agents, n_frames = len(vehicles), int(grid.max()) + 1
+    check_grid(n_agents, n_frames, path, label)  # before the (A, T) arrays
     fields = operator.attrgetter(*_FIELDS, "valid")  # one C call per state
     values = np.array([[fields(state) for state in track.states] for track in vehicles], dtype=np.float64)
     values = values.reshape(n_agents, len(times), len(_FIELDS) + 1)
     observed = (values[:, :, -1] > 0) & np.isfinite(values).all(axis=2) & (values[:, :, 5] > 0)
+    check_crowd(observed, path, label)  # the leader search compares the vehicles of a frame pairwise
     x, y, heading, vx, vy, length = (np.where(observed, values[:, :, i], np.nan) for i in range(len(_FIELDS)))
     speed = np.maximum(vx * np.cos(heading) + vy * np.sin(heading), 0.0)
     # The velocity of every valid state as recorded (an infinite one too): a corrupt one must not hide behind
