@@ -90,6 +90,7 @@ def load_unit(path: Path, criteria: Criteria) -> list[Event]:
     if off_grid.any():
         value = c["timestamp"][np.flatnonzero(off_grid)[0]]
         raise DataError(f"timestamp {value:.6g} s is not on the 0.1 s grid", path)
+    check_plausible(path, duration=float(c["timestamp"][-1] - c["timestamp"][0]), what="column timestamp")
     frame = grid.astype(np.int64)
     if len(np.unique(frame)) != len(frame):
         raise DataError("timestamps repeat", path)

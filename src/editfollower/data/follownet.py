@@ -110,6 +110,9 @@ class _ArrayType:
     def __repr__(self) -> str:
         return "numpy.ndarray"
 
+    def __call__(self, *arguments: Any) -> None:
+        raise NotFromData(f"numpy.ndarray{arguments!r}: uninitialised memory of a declared shape")
+
 
 ARRAY_TYPE = _ArrayType()
 

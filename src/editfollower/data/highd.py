@@ -414,6 +414,7 @@ def load_unit(path: Path, criteria: Criteria, *, classes: Sequence[str] = CLASSE
     dt = 1.0 / read_frame_rate(recording_meta_path)
     meta = read_tracks_meta(tracks_meta_path)
     t = read_tracks(path)
+    check_plausible(path, duration=float(np.ptp(t["frame"])) * dt, what="column frame")
     starts, slot = vehicle_blocks(t, meta, path, tracks_meta_path)
     vehicle = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(t["id"])]))  # (N,) vehicle of each row
     sign_v = meta["sign"][slot]  # (V,) +1 toward +x, -1 toward -x

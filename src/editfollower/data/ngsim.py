@@ -241,6 +241,8 @@ def sort_rows(
     loc = np.zeros(len(columns["Frame_ID"]), dtype=np.int64) if location is None else location
     vehicle = columns["Vehicle_ID"].astype(np.int64)
     frame = columns["Frame_ID"].astype(np.int64)
+    if len(frame):  # frames count 0.1 s steps from the recording's start
+        check_plausible(path, duration=float(np.abs(frame).max()) * FRAME_MS / 1000, what="column Frame_ID")
     clock = columns["Global_Time"].astype(np.int64)
     order = np.lexsort((clock, frame, vehicle, loc))
     loc, vehicle, frame, clock = loc[order], vehicle[order], frame[order], clock[order]

@@ -66,7 +66,7 @@ import pyarrow.csv as pacsv
 from editfollower.core.errors import DataError
 from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs, list_files, require_finite
-from editfollower.data.plausibility import check_events, speed_along_travel
+from editfollower.data.plausibility import check_events, check_plausible, speed_along_travel
 
 DT = 0.1  # [s] every OpenACC campaign is resampled to 10 Hz
 EARTH_RADIUS = 6_371_000.0  # [m]
@@ -471,6 +471,7 @@ def read_run(path: Path) -> tuple[dict[str, list[str]], dict[str, np.ndarray], n
     if len(c["Time"]) == 0:
         raise DataError("file has a header but only empty data rows", path)
     require_finite(c["Time"], "Time", path)
+    check_plausible(path, duration=float(np.ptp(c["Time"])), what="column Time")
     order = np.argsort(c["Time"], kind="stable")
     c = {name: values[order] for name, values in c.items()}
     ticks = (c["Time"] - c["Time"][0]) / DT

@@ -77,6 +77,10 @@ ABSURD_ACCELERATION = 10.0 * MAX_ACCELERATION  # [m/s^2]
 #: motorway speed moves 30 m between samples, too coarse for car-following dynamics (the sources sample at
 #: 10-25 Hz).
 DT_RANGE = (1e-3, 1.0)  # [s]
+#: Longest time one recording may span [s]: a day. The sources record minutes to an hour per file (a highD
+#: recording about 17 min, an NGSIM period 15 min, an OpenACC or FHWA run well under an hour); a time column that
+#: jumps beyond a day is corrupt, and a loader never lets such a span size what it computes.
+MAX_DURATION_S = 86_400.0  # [s]
 
 
 def check_plausible(
@@ -87,6 +91,7 @@ def check_plausible(
     acceleration: np.ndarray | float | None = None,
     dt: np.ndarray | float | None = None,
     time: np.ndarray | None = None,
+    duration: float | None = None,
     what: str = "",
     unit: str = "m/s",
 ) -> None:
@@ -100,6 +105,7 @@ def check_plausible(
         acceleration: accelerations [m/s^2], any shape, signed; NaN is skipped.
         dt: sample period(s) [s], a number or an array.
         time: (N,) timestamps [s] of one track, which must strictly increase.
+        duration: the time one recording spans [s], at most :data:`MAX_DURATION_S`.
         what: where the values come from (a column, an event), for the message.
         unit: the unit the speed column was read in, for the message (``"ft/s"``: NGSIM).
 
@@ -131,6 +137,12 @@ def check_plausible(
         value = _most_extreme_outside(dt, low, high, skip_nan=False)
         if value is not None:
             raise DataError(f"{label} has time step {value:.6g} s, outside the plausible [{low:g}, {high:g}] s", path)
+    if duration is not None and not (0.0 <= duration <= MAX_DURATION_S):
+        raise DataError(
+            f"{label} spans {duration:.6g} s, beyond the {MAX_DURATION_S:g} s (a day) the longest recording lasts: "
+            "a corrupt time column?",
+            path,
+        )
     if time is not None:
         steps = np.diff(np.asarray(time, dtype=np.float64))
         bad = ~(steps > 0)  # NaN timestamps fail too: a track's clock has no blanks
