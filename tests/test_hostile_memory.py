@@ -247,6 +247,13 @@ def test_npy_object_header_shape_must_match_its_pickle(tmp_path, good_npy):
     extract_skips("follownet", path, r"the header declares shape \(9,\), the data holds \(1,\)", good_npy)
 
 
+def test_npy_stacked_array_of_bytes_widening_past_the_file_is_refused(tmp_path, good_npy):
+    # int8 states: every byte of the file becomes 8 of float64 (and again in the events): refused by size first.
+    path = tmp_path / "int8.npy"
+    np.save(path, np.ones((200, 4, 375), dtype=np.int8))
+    extract_skips("follownet", path, r"a int8 array of shape \(200, 4, 375\) widens to more than 4 times", good_npy)
+
+
 def test_npy_real_arrays_still_load_through_the_builders(tmp_path):
     # Every builder on its legitimate path: arrays, float scalars, lists of rows, protocol 2 (_codecs.encode).
     rows = follownet_event(200)
@@ -395,8 +402,8 @@ def test_gzip_tfrecord_length_beyond_the_limit_is_refused(tmp_path, length, good
 
 
 def test_gzip_tfrecord_length_within_the_limit_but_past_the_stream_is_truncated(tmp_path, good_motion):
-    # 200 MiB declared, 10 bytes there: read in chunks, so memory follows the stream, and the end is named.
-    path = gzip_tfrecord(tmp_path / "scenario.tfrecord.gz", 200 * 2**20)
+    # 60 MiB declared, 10 bytes there: read in chunks, so memory follows the stream, and the end is named.
+    path = gzip_tfrecord(tmp_path / "scenario.tfrecord.gz", 60 * 2**20)
     extract_skips("waymo-motion", path, r"record 0 is truncated: the file ends inside its data", good_motion)
 
 
@@ -405,6 +412,20 @@ def test_plain_tfrecord_length_beyond_the_file_is_truncated(tmp_path, good_motio
     path = tmp_path / "scenario.tfrecord"
     path.write_bytes(header + struct.pack("<I", tfrecord.masked_crc32c(header)) + bytes(10))
     extract_skips("waymo-motion", path, r"record 0 is truncated: it needs 4611686018427387904 data bytes", good_motion)
+
+
+def test_a_record_too_large_to_parse_is_a_data_error(tmp_path, monkeypatch):
+    # Millions of empty sub-messages parse to far more memory than their bytes: a MemoryError names the record.
+    from editfollower.core.errors import DataError
+
+    message = type(waymo_protos.messages().Scenario())
+
+    def exhausted(self, data):
+        raise MemoryError
+
+    monkeypatch.setattr(message, "ParseFromString", exhausted)
+    with pytest.raises(DataError, match=r"x\.tfrecord: record 3 \(2 bytes\) needs more memory to parse"):
+        waymo_protos.parse("Scenario", b"\x12\x00", tmp_path / "x.tfrecord", 3)
 
 
 # ------------------------------------------------------------------------------------------ Waymo perception

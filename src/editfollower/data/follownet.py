@@ -72,8 +72,9 @@ PICKLE_GLOBALS: dict[str, frozenset[str]] = {
     "builtins": frozenset({"complex", "set", "frozenset"}),
     "_codecs": frozenset({"encode"}),
 }
-#: Most memory [bytes] an object array's entries may take as float64, per byte of the file. A real release
-#: stores every number once (8 bytes of array data, or a 9-byte pickled float); float16 entries widen four times.
+#: Most memory [bytes] an array's events may take as float64, per byte of the file (object-array entries and the
+#: stacked array alike). A real release stores every number once (8 bytes of array data, or a 9-byte pickled
+#: float); float16 values widen four times.
 MAX_EXPANSION = 4
 #: Spellings of the one encoding a protocol-2 pickle rebuilds bytes with (``_codecs.encode(text, "latin1")``).
 _LATIN1 = frozenset({"latin1", "latin-1", "iso-8859-1", "iso8859-1", "l1"})
@@ -279,6 +280,12 @@ def split_entries(array: np.ndarray, path: Path) -> tuple[list[np.ndarray], floa
             entries.append(values)
         default_dt = DT_OBJECT
     elif array.ndim == 3 and np.issubdtype(array.dtype, np.number):
+        if array.size * 8 > MAX_EXPANSION * path.stat().st_size:
+            raise DataError(
+                f"a {array.dtype} array of shape {array.shape} widens to more than {MAX_EXPANSION} times the file's "
+                "bytes as float64: store the states as floats",
+                path,
+            )
         if array.shape[1] != 4:
             raise DataError(
                 f"a 3-D array must be (N, 4, T) with the states {', '.join(COLUMNS)} on axis 1, got shape "

@@ -41,8 +41,10 @@ _FOOTER = struct.Struct("<I")  # masked crc of the data
 _GZIP_MAGIC = b"\x1f\x8b"
 _CASTAGNOLI = 0x82F63B78  # CRC-32C polynomial, bit-reflected
 #: Largest record [bytes] a file may declare. A Waymo perception Frame with its camera images and range images
-#: is a few megabytes, a Motion Scenario well under one; a larger length field is a damaged or crafted header.
-MAX_RECORD_BYTES = 256 * 2**20
+#: is a few megabytes, a Motion Scenario about one; a larger length field is a damaged or crafted header. Parsing
+#: a record of many tiny messages takes tens of times its size in memory, so the limit stays far below that of a
+#: small machine.
+MAX_RECORD_BYTES = 64 * 2**20
 #: Bytes read at a time from a compressed stream, whose size is unknown until it ends: memory follows the data
 #: actually there, never the length a header declares.
 _READ_CHUNK = 2**22

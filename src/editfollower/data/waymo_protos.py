@@ -214,4 +214,10 @@ def parse(message_name: str, data: bytes, path: str | Path, index: int, hint: st
         raise DataError(
             f"record {index} is not a valid {message_name} protobuf message ({error}){hint}", path
         ) from None
+    except MemoryError:  # millions of empty sub-messages: two bytes each in the file, far more once parsed
+        raise DataError(
+            f"record {index} ({len(data)} bytes) needs more memory to parse than is available: a {message_name} of "
+            "that many messages is a crafted file",
+            path,
+        ) from None
     return message
