@@ -240,6 +240,13 @@ def test_npy_header_shape_beyond_the_data_is_refused(tmp_path, good_npy):
     extract_skips("follownet", path, r"truncated: 100 data bytes, the header needs 12000000000000", good_npy)
 
 
+def test_npy_header_length_beyond_the_file_is_refused(tmp_path, good_npy):
+    # A version 2 header may declare 4 GiB of itself; NumPy would allocate that before reading it.
+    path = tmp_path / "header.npy"
+    path.write_bytes(b"\x93NUMPY\x02\x00" + struct.pack("<I", 0xFFFFFFF0) + b"{'descr': '<f8'")
+    extract_skips("follownet", path, r"the header declares 4294967280 bytes, the file holds 15 more", good_npy)
+
+
 def test_npy_object_header_shape_must_match_its_pickle(tmp_path, good_npy):
     path = npy_of_objects(tmp_path / "shape.npy", [follownet_event(200)])
     data = path.read_bytes().replace(b"'shape': (1,)", b"'shape': (9,)")

@@ -42,7 +42,7 @@ from __future__ import annotations
 import math
 import pickle
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -210,9 +210,17 @@ def read_array(path: Path) -> np.ndarray:
             read_header = (
                 np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
             )
+            _check_header_length(file, 2 if version == (1, 0) else 4, path)
             shape, _, dtype = read_header(file)
             if dtype.hasobject:
-                array = ArrayUnpickler(file, encoding="latin1").load()
+                try:
+                    array = ArrayUnpickler(file, encoding="latin1").load()
+                except MemoryError:  # a counted opcode (bytes, a string) declares its length; pickle allocates it
+                    raise DataError(
+                        "cannot read as a .npy array: its pickle declares an object larger than the memory "
+                        f"available, far beyond the file's {path.stat().st_size} bytes (a crafted or damaged file)",
+                        path,
+                    ) from None
                 if isinstance(array, np.ndarray) and array.shape != tuple(shape):
                     raise DataError(
                         f"cannot read as a .npy array (the header declares shape {tuple(shape)}, the data holds "
@@ -243,17 +251,25 @@ def read_array(path: Path) -> np.ndarray:
             "bytes (uninitialised memory or a crafted file?)",
             path,
         ) from None
-    except MemoryError:  # a pickle's counted opcode (bytes, a string) declares its length; the unpickler allocates it
-        raise DataError(
-            "cannot read as a .npy array: its pickle declares an object larger than the memory available, far "
-            f"beyond the file's {path.stat().st_size} bytes (a crafted or damaged file)",
-            path,
-        ) from None
     except Exception as error:  # a damaged header or pickle raises many types; the unpickler runs no foreign code
         raise DataError(f"cannot read as a .npy array ({type(error).__name__}: {error})", path) from None
     if not isinstance(array, np.ndarray):
         raise DataError(f"holds a {type(array).__name__}, not a single .npy array", path)
     return array
+
+
+def _check_header_length(file: BinaryIO, size: int, path: Path) -> None:
+    """Refuse a .npy header whose length field (``size`` bytes, at the file's position) runs past the file's end:
+    NumPy would allocate the declared length before reading it."""
+    start = file.tell()
+    declared = int.from_bytes(file.read(size), "little")
+    available = path.stat().st_size - start - size
+    if declared > available:
+        raise DataError(
+            f"cannot read as a .npy array (the header declares {declared} bytes, the file holds {available} more)",
+            path,
+        )
+    file.seek(start)
 
 
 def split_entries(array: np.ndarray, path: Path) -> tuple[list[np.ndarray], float]:
