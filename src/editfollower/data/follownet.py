@@ -155,9 +155,9 @@ def _numpy_global(module: str, name: str) -> Any:
     raise RefusedGlobal(f"{module}.{name}")
 
 
-#: What each name of :data:`PICKLE_GLOBALS` resolves to (by its last component: the spellings share one entry);
-#: None: NumPy's own callable, which builds from the data it is given (``dtype``, ``_frombuffer``: a view of
-#: bytes of the file, reshaped only to their size) or a builtin container of numbers.
+#: What a name of :data:`PICKLE_GLOBALS` resolves to (by name: the two spellings share one entry). A name not
+#: listed is NumPy's own callable, which builds from the data it is given (``dtype``; ``_frombuffer``: a view of
+#: bytes of the file, reshaped only to their size), or a builtin container of numbers.
 PICKLE_BUILDERS: dict[str, Any] = {
     "ndarray": ARRAY_TYPE,
     "_reconstruct": _reconstruct,
