@@ -414,6 +414,17 @@ def test_gzip_tfrecord_length_within_the_limit_but_past_the_stream_is_truncated(
     extract_skips("waymo-motion", path, r"record 0 is truncated: the file ends inside its data", good_motion)
 
 
+def test_gzip_bomb_within_the_limit_is_read_and_refused_by_its_content(tmp_path, good_motion):
+    # 60 MiB of zeros in a 60 kB file, with valid checksums: read within the limit, then no Scenario.
+    data = bytes(60 * 2**20)
+    header = struct.pack("<Q", len(data))
+    record = header + struct.pack("<I", tfrecord.masked_crc32c(header)) + data
+    path = tmp_path / "bomb.tfrecord.gz"
+    path.write_bytes(gzip.compress(record + struct.pack("<I", tfrecord.masked_crc32c(data)), compresslevel=1))
+    assert path.stat().st_size < 2**20
+    extract_skips("waymo-motion", path, r"record 0 is not a valid Scenario protobuf message", good_motion)
+
+
 def test_plain_tfrecord_length_beyond_the_file_is_truncated(tmp_path, good_motion):
     header = struct.pack("<Q", 2**62)
     path = tmp_path / "scenario.tfrecord"
