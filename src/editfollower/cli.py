@@ -29,9 +29,17 @@ from editfollower.cli_commands import (
     cmd_sumo,
     cmd_train,
 )
-from editfollower.cli_config import add_config_flags
+from editfollower.cli_config import add_config_flags, number
+from editfollower.config import MAX_BUDGET_MINUTES, MAX_HORIZON_S, MAX_HZ, MAX_SEED
 from editfollower.core.errors import EditFollowerError
 from editfollower.presets import load_preset
+
+#: The readers of the flags outside the run configuration (seeds share the run configuration's range).
+SEED = number(int, 0, MAX_SEED)
+COUNT = number(int, 1)  # vehicles, platoon sizes: at least one
+SEEDS = number(int, 1, 1000)  # split seeds trained
+WORKERS = number(int, 1, 1024)
+MINUTES = number(float, above=0.0, high=MAX_BUDGET_MINUTES)
 
 CHECKPOINT_HELP = "a trained checkpoint (model.pt), or a shipped model's name: default (the headway ACC knob)"
 
@@ -39,8 +47,12 @@ CHECKPOINT_HELP = "a trained checkpoint (model.pt), or a shipped model's name: d
 def _add_criteria(parser: argparse.ArgumentParser) -> None:
     """``extract``'s event criteria (:class:`~editfollower.data.Criteria`) as flags."""
     group = parser.add_argument_group("extraction criteria (docs/design.md defaults)")
-    group.add_argument("--min-duration", type=float, default=15.0, metavar="S", help="shortest event [s] (15)")
-    group.add_argument("--min-gap", type=float, default=0.0, metavar="M", help="gap must stay above this [m] (0)")
+    group.add_argument(
+        "--min-duration", type=number(float, 0.0), default=15.0, metavar="S", help="shortest event [s] (15)"
+    )
+    group.add_argument(
+        "--min-gap", type=number(float), default=0.0, metavar="M", help="gap must stay above this [m] (0)"
+    )
     group.add_argument("--allow-invalid", action="store_true", help="do not break events at invalid samples")
     group.add_argument("--ignore-lanes", action="store_true", help="keep events in which the follower changes lane")
 
@@ -51,7 +63,13 @@ def _add_run_flags(p: argparse.ArgumentParser, single: bool) -> None:
     add_config_flags(p, per_run=single)
     if single:
         p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
-    p.add_argument("--threads", type=int, help="torch CPU threads [torch's default]")
+        p.add_argument(
+            "--overwrite",
+            action="store_true",
+            help="train afresh over the run in --out (its model.pt, last.pt and log.csv are removed first); with"
+            " --resume only where it has no last.pt",
+        )
+    p.add_argument("--threads", type=WORKERS, help="torch CPU threads [torch's default]")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
@@ -99,7 +117,9 @@ def _add_data_verbs(sub: Any) -> None:
         default="pool",
         help="pool: local processes; ray: Ray tasks, local or on the cluster of RAY_ADDRESS ([dist] extra) (pool)",
     )
-    p.add_argument("--workers", type=int, help="pool: processes, one file/recording each (1); ray: local CPUs (all)")
+    p.add_argument(
+        "--workers", type=WORKERS, help="pool: processes, one file/recording each (1); ray: local CPUs (all)"
+    )
     p.add_argument(
         "--option", action="append", default=[], metavar="KEY=VALUE", help="source-specific option (repeatable)"
     )
@@ -111,26 +131,26 @@ def _add_data_verbs(sub: Any) -> None:
     p.add_argument("events", help="event store (.parquet)")
     p.add_argument("--png", help="figure path (default: <store>_summary.png beside the store)")
     p.add_argument("--json", help="also write the tables as JSON here")
-    p.add_argument("--seed", type=int, default=0, help="split seed (0)")
+    p.add_argument("--seed", type=SEED, default=0, help="split seed (0)")
     p.set_defaults(func=cmd_info)
 
     job = load_preset("main").job  # the main job's seeds and budget: configs/main.toml
     p = sub.add_parser("pipeline", help="the main job on the bundled FHWA data (the main preset)")
     p.add_argument("--out", default="runs/fhwa", help="output directory (runs/fhwa)")
-    p.add_argument("--seed", type=int, default=0, help="first split seed (0)")
+    p.add_argument("--seed", type=SEED, default=0, help="first split seed (0)")
     p.add_argument(
         "--seeds",
-        type=int,
+        type=SEEDS,
         default=job["seeds"],
         help=f"split seeds trained, from --seed on ({job['seeds']})",
     )
     p.add_argument(
         "--budget-minutes",
-        type=float,
+        type=MINUTES,
         default=job["budget_minutes"],
         help=f"training wall time for all the models together [{job['budget_minutes']:g}]",
     )
-    p.add_argument("--workers", type=int, help="training processes (one per core, at most 2)")
+    p.add_argument("--workers", type=WORKERS, help="training processes (one per core, at most 2)")
     p.add_argument("--data-only", action="store_true", help="stop after extract, label and summary")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_pipeline)
@@ -161,7 +181,7 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p.add_argument("--psi", help="psi factors of the training median, e.g. 0.5,1,1.5 (Edit_ models; default 0.5,1,1.5)")
     p.add_argument(
         "--platoon",
-        type=int,
+        type=COUNT,
         default=1,
         help="followers per psi, in a line (1; at most sim.simulate.MAX_PLATOON per psi and MAX_VEHICLES in all)",
     )
@@ -174,10 +194,12 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p.add_argument("checkpoint", help=CHECKPOINT_HELP)
     p.add_argument("--scenario", default="highway", help="highway (platoon behind a braking leader) or ring (highway)")
     p.add_argument("--psi", help="psi factors of the training median (Edit_ models; default 0.5,1,1.5)")
-    p.add_argument("--duration", type=float, help="simulated time [s] (scenario default)")
-    p.add_argument("--vehicles", type=int, help="vehicles (scenario default)")
-    p.add_argument("--penetration", type=float, help="share of Follower-driven vehicles, 0-1 (1)")
-    p.add_argument("--seed", type=int, default=0, help="SUMO seed (0)")
+    p.add_argument(
+        "--duration", type=number(float, above=0.0, high=86400.0), help="simulated time [s] (scenario default)"
+    )
+    p.add_argument("--vehicles", type=COUNT, help="vehicles (scenario default)")
+    p.add_argument("--penetration", type=number(float, 0.0, 1.0), help="share of Follower-driven vehicles, 0-1 (1)")
+    p.add_argument("--seed", type=SEED, default=0, help="SUMO seed (0)")
     p.add_argument("--no-safety", action="store_true", help="switch the Follower's safety filter off")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_sumo)
@@ -189,7 +211,7 @@ def _add_closed_loop_verbs(sub: Any) -> None:
         help="a checkpoint, a shipped model's name or a directory of checkpoints (default: the main command's"
         " runs/fhwa, else the shipped models)",
     )
-    p.add_argument("--port", type=int, default=8050, help="port (8050)")
+    p.add_argument("--port", type=number(int, 1, 65535), default=8050, help="port (8050)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1: this machine only)")
     p.add_argument("--events", help="an event store (.parquet) or 'bundled': its events become scenarios")
     p.set_defaults(func=cmd_serve)
@@ -197,7 +219,11 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p = sub.add_parser("export", help="the one-step policy as ONNX, state in and out ([export] extra)")
     p.add_argument("checkpoint", help=CHECKPOINT_HELP)
     p.add_argument("-o", "--output", required=True, help="step graph file (.onnx); the begin graph goes beside it")
-    p.add_argument("--max-steps", type=int, help="transformer only: KV-cache length in steps (the horizon)")
+    p.add_argument(
+        "--max-steps",
+        type=number(int, 1, int(MAX_HORIZON_S * MAX_HZ)),
+        help="transformer only: KV-cache length in steps (the horizon)",
+    )
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("report", help="one self-contained HTML report (and Markdown) of a run directory")
@@ -231,8 +257,8 @@ def _add_model_verbs(sub: Any) -> None:
     p = sub.add_parser("benchmark", help="the paper's tables: every model over K split seeds")
     p.add_argument("events", help="event store (.parquet) or 'bundled' (FHWA)")
     p.add_argument("--out", required=True, help="benchmark directory (resumed if it exists)")
-    p.add_argument("--budget-minutes", type=float, help="wall time for the whole benchmark, shared over the runs")
-    p.add_argument("--seeds", type=int, default=5, help="grouped split seeds 0..K-1 (5)")
+    p.add_argument("--budget-minutes", type=MINUTES, help="wall time for the whole benchmark, shared over the runs")
+    p.add_argument("--seeds", type=SEEDS, default=5, help="grouped split seeds 0..K-1 (5)")
     p.add_argument("--models", nargs="+", help="architectures (idm lstm lstm_idm transformer)")
     p.add_argument("--metrics", nargs="+", help="Edit_ models' psi metrics (speed acceleration jerk headway), or none")
     p.add_argument("--tables-only", action="store_true", help="only rebuild the tables from the runs in --out")

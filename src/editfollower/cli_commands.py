@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -195,8 +196,8 @@ def _factors(text: str, flag: str = "--factors") -> tuple[float, ...]:
         factors = tuple(float(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise EditFollowerError(f"{flag} must be numbers separated by commas, got {text!r}") from None
-    if len(factors) < 2 or any(not f > 0 for f in factors):
-        raise EditFollowerError(f"{flag} needs at least two positive numbers, got {text!r}")
+    if len(factors) < 2 or any(not (f > 0 and math.isfinite(f)) for f in factors):
+        raise EditFollowerError(f"{flag} needs at least two positive finite numbers, got {text!r}")
     return factors
 
 
@@ -374,16 +375,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     if resolved.warm_start and "warm_start" not in settings.get("train", {}):
         baseline = resolve(args.model, None, baseline_settings(settings), preset=False)
         print(f"training its baseline {baseline.run.model.display_name} first (reused if done) -> {out / 'baseline'}")
-        _train_and_say(baseline.run, events, out / "baseline", True, args.quiet)
-    _train_and_say(resolved.run, events, out, args.resume, args.quiet)
+        _train_and_say(baseline.run, events, out / "baseline", (True, args.overwrite), args.quiet)
+    _train_and_say(resolved.run, events, out, (args.resume, args.overwrite), args.quiet)
     return 0
 
 
-def _train_and_say(run: Any, events: list, out: Path, resume: bool, quiet: bool) -> None:
-    """Train ``run`` into ``out`` and print what was kept."""
+def _train_and_say(run: Any, events: list, out: Path, resume: tuple[bool, bool], quiet: bool) -> None:
+    """Train ``run`` into ``out`` (``resume``: resume, overwrite, as :func:`~editfollower.training.train.train`
+    takes them) and print what was kept."""
     from editfollower.training.train import train
 
-    result = train(run, events, out, resume=resume, progress=not quiet)
+    result = train(run, events, out, resume=resume[0], overwrite=resume[1], progress=not quiet)
     knob = ""
     if run.model.conditioned and run.train.selection == "knob":
         knob = (

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from typing import Any
 
-from editfollower.config import SECTIONS, ConfigError, flag_name
+from editfollower.config import SECTIONS, ConfigError, check_field, flag_name
 from editfollower.presets import FIXED, Settings, check_settings, merge, read_toml
 
 #: The field types a setting may have (the annotations of the config dataclasses) -> how a string reads as one.
@@ -121,14 +122,46 @@ def _add_field_flag(group: Any, section: str, f: dataclasses.Field) -> None:
     group.add_argument(flag_name(f.name), **options)
 
 
-def _flag_reader(section: str, name: str):
-    """argparse's ``type`` for a field: the string read as the field's type, a clear error otherwise."""
+def _flag_reader(section: str, name: str) -> Callable[[str], Any]:
+    """argparse's ``type`` for a field: the string read as the field's type and checked against the field's
+    range (:func:`~editfollower.config.check_field`, what a stored configuration is checked with), a clear
+    error otherwise."""
+    f = next(f for f in dataclasses.fields(SECTIONS[section]) if f.name == name)
 
     def read(text: str) -> Any:
         try:
-            return parse_value(section, name, text, flag_name(name))
+            value = parse_value(section, name, text, flag_name(name))
+            check_field(f, value)
+            return value
         except ConfigError as error:
             raise argparse.ArgumentTypeError(str(error)) from None
+
+    return read
+
+
+def number(
+    kind: type, low: float | None = None, high: float | None = None, above: float | None = None
+) -> Callable[[str], Any]:
+    """argparse's ``type`` for a flag outside the run configuration: an ``int`` or a finite ``float`` with
+    ``low <= value <= high`` (``above``: an exclusive lower bound); NaN and infinities are refused, one clear
+    error (argparse's exit 2) each."""
+
+    def read(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"not {'a whole number' if kind is int else 'a number'}: {text!r}"
+            ) from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+        if low is not None and not value >= low:
+            raise argparse.ArgumentTypeError(f"must be at least {low:g}, got {text!r}")
+        if above is not None and not value > above:
+            raise argparse.ArgumentTypeError(f"must be above {above:g}, got {text!r}")
+        if high is not None and not value <= high:
+            raise argparse.ArgumentTypeError(f"must be at most {high:g}, got {text!r}")
+        return value
 
     return read
 

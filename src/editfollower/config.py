@@ -7,7 +7,8 @@ Every field is written once, here, with its help text (units included) and its k
 :func:`load_run_config` is the one reader of a stored configuration and holds every migration of older files.
 
 Metadata keys: ``help`` (the flag's help, units in brackets), ``choices``, ``min`` (inclusive lower bound),
-``above`` (exclusive lower bound), ``weight`` (a loss weight: finite and >= 0), ``edit_only`` (read by an
+``above`` (exclusive lower bound), ``max`` (inclusive upper bound: what a stored or given size, rate or duration
+may claim before anything is allocated for it), ``weight`` (a loss weight: finite and >= 0), ``edit_only`` (read by an
 ``Edit_`` model's training only), ``only`` (the architectures that read the field), ``flag`` (False: no
 command-line flag, set by ``--model``/``--courtesy``), ``per_run`` (set per run by the benchmark, not shared).
 
@@ -48,6 +49,22 @@ HZ = 10.0  # [1/s] default model rate
 HISTORY_S = 4.0  # [s]
 HORIZON_S = 11.0  # [s]
 
+# The largest values a run's settings may claim (field metadata ``max``): a stored checkpoint or a flag beyond them
+# is refused before anything is allocated for it, so a small file cannot ask for gigabytes.
+MAX_WIDTH = 4096  # hidden size, knob-branch width
+MAX_LAYERS = 16
+MAX_HEADS = 64
+MAX_HZ = 1000.0  # [1/s]
+MAX_HISTORY_S = 60.0  # [s]
+MAX_HORIZON_S = 120.0  # [s], also the stride's bound
+MAX_SMOOTH = 1001  # [samples]
+MAX_EPOCHS = 1_000_000
+MAX_BATCH = 1_000_000  # windows per step
+MAX_WINDOWS = 1_000_000_000
+MAX_EXTRA_REQUESTS = 100
+MAX_BUDGET_MINUTES = 1e6  # [min]
+MAX_SEED = 2**32 - 1  # numpy's and torch's seed range, alike on every platform
+
 
 class ConfigError(EditFollowerError, ValueError):
     """A configuration value out of its range, an unknown key, or a configuration file that cannot be read."""
@@ -63,22 +80,35 @@ def flag_name(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def check_field(f: dataclasses.Field, value: Any) -> None:
+    """The range, choice, weight and finiteness checks that field ``f``'s metadata declares, on ``value`` (already
+    of the field's type); one ConfigError naming the field and its flag. The CLI's flags and the loaders of stored
+    configurations call it alike, so both refuse the same values."""
+    meta, where = f.metadata, f"{f.name} ({flag_name(f.name)})"
+    if value is None:
+        return
+    if "choices" in meta and value not in meta["choices"]:
+        what = meta.get("what", "value")
+        raise ConfigError(f"{where}: unknown {what} {value!r}; choose one of {', '.join(meta['choices'])}")
+    numbers = value if isinstance(value, tuple | list) else (value,)
+    if any(isinstance(v, float) and not math.isfinite(v) for v in numbers):
+        raise ConfigError(f"{where} must be a finite number, got {value!r}")
+    if meta.get("weight") and not value >= 0:
+        raise ConfigError(f"{where} must be a finite number >= 0 (a loss weight), got {value:g}")
+    if "min" in meta and not value >= meta["min"]:
+        raise ConfigError(f"{where} must be at least {meta['min']:g}, got {value!r}")
+    if "above" in meta and not value > meta["above"]:
+        raise ConfigError(f"{where} must be above {meta['above']:g}, got {value!r}")
+    if "max" in meta and not value <= meta["max"]:
+        raise ConfigError(f"{where} must be at most {meta['max']:g}, got {value!r}")
+
+
 def _check_fields(config: Any) -> None:
-    """Every range, choice and weight check that a field's metadata declares; one ConfigError naming the flag."""
+    """Every field of a config dataclass: of its annotated type (:func:`check_type`), then :func:`check_field`."""
     for f in dataclasses.fields(config):
-        value, meta = getattr(config, f.name), f.metadata
-        where = f"{f.name} ({flag_name(f.name)})"
-        if value is None:
-            continue
-        if "choices" in meta and value not in meta["choices"]:
-            what = meta.get("what", "value")
-            raise ConfigError(f"{where}: unknown {what} {value!r}; choose one of {', '.join(meta['choices'])}")
-        if meta.get("weight") and not (math.isfinite(value) and value >= 0):
-            raise ConfigError(f"{where} must be a finite number >= 0 (a loss weight), got {value:g}")
-        if "min" in meta and not value >= meta["min"]:
-            raise ConfigError(f"{where} must be at least {meta['min']:g}, got {value!r}")
-        if "above" in meta and not value > meta["above"]:
-            raise ConfigError(f"{where} must be above {meta['above']:g}, got {value!r}")
+        value = getattr(config, f.name)
+        check_type(type(config), f.name, value, type(config).__name__)
+        check_field(f, value)
 
 
 #: The annotations of the config fields -> the Python types a stored or written value may have.
@@ -127,10 +157,10 @@ class ModelConfig:
     name: str = field(metadata={"help": "registry key (idm, lstm, lstm_idm, transformer)", "flag": False})
     conditioned: bool = setting(False, "the Edit_ variant (psi as input and a courtesy loss)", flag=False)
     metric: str | None = setting(None, "the psi metric an Edit_ model obeys", flag=False)
-    hidden: int = setting(64, "LSTM hidden size / Transformer width", min=1)
-    layers: int = setting(1, "encoder layers", min=1)
-    decoder_layers: int = setting(1, "Transformer decoder layers", min=1, only=("transformer",))
-    heads: int = setting(4, "Transformer attention heads", min=1, only=("transformer",))
+    hidden: int = setting(64, "LSTM hidden size / Transformer width", min=1, max=MAX_WIDTH)
+    layers: int = setting(1, "encoder layers", min=1, max=MAX_LAYERS)
+    decoder_layers: int = setting(1, "Transformer decoder layers", min=1, max=MAX_LAYERS, only=("transformer",))
+    heads: int = setting(4, "Transformer attention heads", min=1, max=MAX_HEADS, only=("transformer",))
     idm_per_step: bool = setting(
         True, "an LSTM cell re-estimates the IDM parameters at every horizon step (off: once per event)",
         only=("lstm_idm",),
@@ -139,7 +169,7 @@ class ModelConfig:
         True, "per-step: the cell corrects the event's IDM parameters (off: re-estimates them from its state)",
         only=("lstm_idm",),
     )  # fmt: skip
-    dropout: float = setting(0.0, "dropout probability inside the networks", min=0.0)
+    dropout: float = setting(0.0, "dropout probability inside the networks", min=0.0, max=1.0)
     psi_scale: str = setting(
         "log", "psi standardized as log psi (every metric positive, right-skewed) or linear (the paper's)",
         choices=("log", "linear"),
@@ -155,7 +185,7 @@ class ModelConfig:
     )  # fmt: skip
     knob_branch: int = setting(
         0, "Edit_: width of a knob branch that moves the baseline network's command (lstm_idm: its IDM "
-        "parameters); 0 = psi is a network input", min=0, edit_only=True,
+        "parameters); 0 = psi is a network input", min=0, max=MAX_WIDTH, edit_only=True,
         only=("lstm", "lstm_idm", "transformer"),
     )  # fmt: skip
 
@@ -233,12 +263,12 @@ class WindowConfig:
     """How events become training and evaluation windows (:func:`editfollower.data.windows.make_windows`), and the
     psi options of their labels; a trained model is read with the same ones."""
 
-    hz: float = setting(HZ, "model rate [1/s]", above=0.0)
-    history_s: float = setting(HISTORY_S, "history the model begins from [s]", above=0.0)
-    horizon_s: float = setting(HORIZON_S, "horizon the model drives [s]", above=0.0)
-    stride_s: float = setting(1.0, "training window stride [s]", above=0.0)
+    hz: float = setting(HZ, "model rate [1/s]", above=0.0, max=MAX_HZ)
+    history_s: float = setting(HISTORY_S, "history the model begins from [s]", above=0.0, max=MAX_HISTORY_S)
+    horizon_s: float = setting(HORIZON_S, "horizon the model drives [s]", above=0.0, max=MAX_HORIZON_S)
+    stride_s: float = setting(1.0, "training window stride [s]", above=0.0, max=MAX_HORIZON_S)
     courtesy_mode: str = setting("magnitude", "psi option of the labels", choices=MODES)
-    smooth: int = setting(1, "psi smoothing window [samples], odd", min=1)
+    smooth: int = setting(1, "psi smoothing window [samples], odd", min=1, max=MAX_SMOOTH)
 
     def __post_init__(self) -> None:
         _check_fields(self)
@@ -253,25 +283,35 @@ class TrainConfig:
     """Everything besides the architecture and the windows that decides a training run's numbers (help texts:
     the fields'; :mod:`editfollower.training.train` describes the anchor, the selection and the budget)."""
 
-    epochs: int = setting(30, "most epochs", min=1)
-    batch_size: int = setting(128, "windows per optimizer step (the global batch under torchrun)", min=1)
-    lr: float = setting(1e-3, "network learning rate (IDM parameter heads learn 10x faster)", above=0.0)
+    epochs: int = setting(30, "most epochs", min=1, max=MAX_EPOCHS)
+    batch_size: int = setting(128, "windows per optimizer step (the global batch under torchrun)", min=1, max=MAX_BATCH)
+    lr: float = setting(1e-3, "network learning rate (IDM parameter heads learn 10x faster)", above=0.0, max=1.0)
     grad_clip: float = setting(1.0, "gradient-norm bound", above=0.0)
-    patience: int = setting(15, "epochs without validation improvement before stopping", min=1)
-    seed: int = setting(0, "weights, shuffling and psi requests seed", per_run=True)
-    split_seed: int = setting(0, "grouped split seed", per_run=True)
+    patience: int = setting(15, "epochs without validation improvement before stopping", min=1, max=MAX_EPOCHS)
+    seed: int = setting(0, "weights, shuffling and psi requests seed", min=0, max=MAX_SEED, per_run=True)
+    split_seed: int = setting(0, "grouped split seed", min=0, max=MAX_SEED, per_run=True)
     alpha: float = setting(10.0, "courtesy loss weight", weight=True, edit_only=True)
     request_range: tuple[float, float] = setting(
         (0.5, 1.5), "extra psi request factors LO,HI around the anchor", edit_only=True
     )
     extra_requests: int = setting(
-        5, "extra psi requests per window (each one more rollout; 0 = the paper's recipe)", min=0, edit_only=True
+        5,
+        "extra psi requests per window (each one more rollout; 0 = the paper's recipe)",
+        min=0,
+        max=MAX_EXTRA_REQUESTS,
+        edit_only=True,
     )
     budget_minutes: float | None = setting(
-        None, "stop starting epochs after this training wall time [min] (none: no limit)", above=0.0, per_run=True
+        None,
+        "stop starting epochs after this training wall time [min] (none: no limit)",
+        above=0.0,
+        max=MAX_BUDGET_MINUTES,
+        per_run=True,
     )
     device: str = setting("cpu", "cpu, cuda or cuda:N (under torchrun each rank takes cuda:LOCAL_RANK)")
-    max_windows: int | None = setting(None, "cap on training windows, for quick runs (none: all)", min=1)
+    max_windows: int | None = setting(
+        None, "cap on training windows, for quick runs (none: all)", min=1, max=MAX_WINDOWS
+    )
     knob_weight: float = setting(
         10.0, "weight of the knob term (behaved psi moves as the request did), 0 = the paper's recipe",
         weight=True, edit_only=True,
@@ -367,7 +407,16 @@ def load_run_config(stored: Mapping[str, Any], source: str | Path = "configurati
     with). Raises one ConfigError naming ``source`` when a value is unknown or out of range.
     """
     try:
+        sections = [stored.get("run_config"), stored.get("model_config"), stored.get("train_config")]
+        for name, value in zip(("run_config", "model_config", "train_config"), sections, strict=True):
+            if value is not None and not isinstance(value, Mapping):
+                raise ConfigError(f"{name} is a {type(value).__name__}, not a table of settings")
         if "run_config" in stored:
+            for name in ("model", "train", "windows"):
+                if not isinstance(stored["run_config"].get(name, {}), Mapping):
+                    raise ConfigError(
+                        f"run_config's {name} is a {type(stored['run_config'][name]).__name__}, not a table"
+                    )
             run = dict(stored["run_config"])
             model, train, windows = dict(run["model"]), dict(run.get("train", {})), dict(run.get("windows", {}))
         else:

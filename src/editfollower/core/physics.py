@@ -81,7 +81,7 @@ class IDMParams:
         for name, (lo, hi) in IDM_BOUNDS.items():
             u = (values[name] - lo) / (hi - lo)
             u = min(max(u, 1e-4), 1 - 1e-4)
-            raw.append(torch.logit(torch.tensor(u, dtype=torch.float64)).item())
+            raw.append(torch.logit(torch.tensor(u, dtype=torch.float64, device="cpu")).item())
         return torch.tensor(raw)
 
     def as_dict(self) -> dict[str, Tensor]:

@@ -359,13 +359,13 @@ def _training(
     result_path = run_dir / "train_result.json"
     if result_path.is_file():
         return _read_json(result_path), False
-    # always resume=True: train() starts afresh without last.pt, and a run killed between writing
-    # model.pt and last.pt in its first epoch must not stop the benchmark with "already holds a run"
+    # resume=True, overwrite=True: a run with a last.pt resumes; one without (killed between writing model.pt
+    # and last.pt in its first epoch) starts afresh over its model.pt: without train_result.json it never finished
     started = (run_dir / "last.pt").is_file()
     config = run.train
     budget = "" if config.budget_minutes is None else f", budget {config.budget_minutes:.2f} min"
     say(f"{'resuming' if started else 'training'}{budget}")
-    result = train(run, events, run_dir, resume=True, progress=progress)
+    result = train(run, events, run_dir, resume=True, overwrite=True, progress=progress)
     training = {
         "epochs_run": result.epochs_run,
         "best_epoch": result.best_epoch,

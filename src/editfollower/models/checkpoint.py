@@ -206,6 +206,37 @@ def _check_finite(state: Mapping[str, Any], config: ModelConfig, normalization: 
             raise DataError(f"checkpoint's training median of {config.metric} psi is {median}", path)
 
 
+def _check_shapes(config: ModelConfig, normalization: Normalization, state: Any, path: Path) -> None:
+    """Refuse weights that do not fit the stored architecture, before the model is built: the architecture is
+    built on torch's ``meta`` device (shapes only, no memory), so a small file claiming a huge model is refused
+    without allocating it."""
+    if not isinstance(state, Mapping):
+        raise SchemaError(
+            f"checkpoint content does not rebuild a model: its state_dict is a {type(state).__name__}, not a "
+            "mapping of tensors",
+            path,
+        )
+    with torch.device("meta"):
+        expected = {name: tuple(t.shape) for name, t in build_model(config, normalization).state_dict().items()}
+    stored = {name: tuple(t.shape) for name, t in state.items() if isinstance(t, torch.Tensor)}
+    missing = sorted(set(expected) - set(stored))
+    if missing:
+        more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+        raise SchemaError(
+            f"checkpoint content does not rebuild a model: it lacks the weights {missing[0]}{more} of its stored "
+            "architecture",
+            path,
+        )
+    wrong = [name for name in expected if stored[name] != expected[name]]
+    if wrong:
+        name = wrong[0]
+        raise SchemaError(
+            f"checkpoint content does not rebuild a model: its weights do not fit its stored architecture ({name}: "
+            f"shape {list(stored[name])}, the configuration needs {list(expected[name])})",
+            path,
+        )
+
+
 def load_checkpoint(path: str | Path) -> Checkpoint:
     """Rebuild the model stored in ``path`` (or the shipped reference model that ``path`` names, ``"default"``
     included: :func:`editfollower.bundled.reference.resolve`).
@@ -223,8 +254,11 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     config = run.model
     try:
         normalization = Normalization.from_dict(payload["normalization"])
+        _check_shapes(config, normalization, payload["state_dict"], path)  # before anything is allocated
         model = build_model(config, normalization)
         model.load_state_dict(payload["state_dict"])
+    except SchemaError:  # _check_shapes': it names the file already
+        raise
     except (KeyError, TypeError, ValueError, RuntimeError) as error:
         detail = (str(error).strip().splitlines() or [type(error).__name__])[0]
         raise SchemaError(f"checkpoint content does not rebuild a model ({detail})", path) from None

@@ -156,22 +156,26 @@ def resume_problems(saved: dict[str, Any], meta: dict[str, Any]) -> list[str]:
     return problems
 
 
-def open_run(out: Path, resume: bool, meta: dict[str, Any]) -> tuple[str, Any]:
+def open_run(out: Path, resume: bool, meta: dict[str, Any], overwrite: bool = False) -> tuple[str, Any]:
     """Rank 0's look at the run directory: ``("fresh", None)``, ``("resume", saved state)`` or ``("error", text)``.
 
-    Errors travel as text so that every rank raises the same one instead of waiting for rank 0 forever.
+    A directory holding a run (``model.pt``, ``last.pt`` or ``log.csv``) is never trained over unless
+    ``overwrite``: without ``resume`` it is refused, and with ``resume`` but no ``last.pt`` (a finished run whose
+    last.pt was removed, or one that is not ours) too, since a fresh run would replace its ``model.pt``. With
+    ``overwrite`` the run starts afresh there (:func:`clear_run` removes its files), or with ``resume`` continues
+    from its last.pt where there is one. Errors travel as text so that every rank raises the same one instead of
+    waiting for rank 0 forever.
     """
     last_path = out / "last.pt"
     existing = [name for name in RUN_FILES if (out / name).exists()]
-    if not resume:
-        if existing:
-            return "error", (
-                f"{out} already holds a training run ({', '.join(existing)}); pass resume (--resume) to continue "
-                "it, or pick another --out"
-            )
-        return "fresh", None
-    if not last_path.exists():
-        return "fresh", None  # killed before its first epoch ended: nothing to lose
+    if existing and not overwrite and not (resume and last_path.exists()):
+        why = "it has no last.pt to resume from" if resume else "pass resume (--resume) to continue it"
+        return "error", (
+            f"{out} already holds a training run ({', '.join(existing)}); {why}. Pass --overwrite to train afresh "
+            "over it (its model.pt is replaced), or pick another --out"
+        )
+    if not (resume and last_path.exists()):
+        return "fresh", None  # nothing there, or overwrite asked for
     try:
         payload = read_payload(last_path)
     except EditFollowerError as error:
@@ -190,6 +194,13 @@ def open_run(out: Path, resume: bool, meta: dict[str, Any]) -> tuple[str, Any]:
             "settings and events, or pick another --out"
         )
     return "resume", {"state_dict": payload["state_dict"], "optimizer": saved["optimizer"], "state": saved["state"]}
+
+
+def clear_run(out: Path) -> None:
+    """Remove a run's files (``model.pt``, ``last.pt``, ``log.csv``) before a fresh run over it (overwrite): a
+    kill during its first epoch must not leave the old model beside the new configuration."""
+    for name in RUN_FILES:
+        (out / name).unlink(missing_ok=True)
 
 
 def remove_stale_temporaries(out: Path) -> None:

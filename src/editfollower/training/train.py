@@ -72,6 +72,7 @@ from editfollower.training.losses import LossTerms, batch_loss, request_anchor
 from editfollower.training.run_dir import (
     CONFIG_FILE,
     TrainState,
+    clear_run,
     open_run,
     remove_stale_temporaries,
     write_log,
@@ -149,12 +150,15 @@ def prepare_windows(
         mode=windows.courtesy_mode,
         smooth=windows.smooth,
     )
-    train = make_windows(parts["train"], stride_s=windows.stride_s, **options)
+    try:  # events too short for one window: no optimizer step could be made, which is an error, not a model
+        train = make_windows(parts["train"], stride_s=windows.stride_s, **options)
+        val = make_windows(parts["val"], stride_s=None, **options)
+        val_strided = make_windows(parts["val"], stride_s=windows.stride_s, **options)
+    except ValueError as error:
+        raise DataError(f"training cannot start: {error} (training and validation events need one each)") from None
     if config.max_windows is not None and len(train) > config.max_windows:
         keep = torch.randperm(len(train), generator=torch.Generator().manual_seed(config.seed))[: config.max_windows]
         train = train.select(keep.sort().values)
-    val = make_windows(parts["val"], stride_s=None, **options)
-    val_strided = make_windows(parts["val"], stride_s=windows.stride_s, **options)
     return train, val, val_strided
 
 
@@ -398,7 +402,7 @@ def _epoch_line(name: str, row: dict[str, float], val: dict[str, float], knob: d
 
 def _start_run(
     out: Path,
-    resume: bool,
+    resume: tuple[bool, bool],
     meta: dict[str, Any],
     model: CarFollowingModel,
     optimizer: torch.optim.Optimizer,
@@ -410,7 +414,7 @@ def _start_run(
     if ``config.warm_start``, whose RMS jerk on ``sweep_windows`` becomes the state's comfort reference) or the
     state of ``last.pt`` loaded into ``model`` and ``optimizer``."""
     rank, world, device = where
-    status, saved = open_run(out, resume, meta) if rank == 0 else (None, None)
+    status, saved = open_run(out, resume[0], meta, overwrite=resume[1]) if rank == 0 else (None, None)
     status, saved = broadcast_object((status, saved), world)
     if status == "error":
         raise EditFollowerError(saved)
@@ -432,6 +436,8 @@ def _start_run(
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         remove_stale_temporaries(out)
+        if status == "fresh":
+            clear_run(out)  # overwrite: the old run's files go before the new run writes any
         if status == "resume":
             write_log(out / "log.csv", state.log)  # a kill between last.pt and log.csv left the log behind
     state.world_size = world
@@ -504,6 +510,7 @@ def train(
     out: str | Path,
     *,
     resume: bool = False,
+    overwrite: bool = False,
     progress: bool = True,
     on_step: Callable[[int, int], None] | None = None,
 ) -> TrainResult:
@@ -514,7 +521,10 @@ def train(
             and the windows.
         events: every event; the grouped split (``run.train.split_seed``) picks training and validation ones.
         out: run directory (refused if it holds a run, unless ``resume``); its ``config.toml`` records ``run``.
-        resume: continue from ``out/last.pt`` (refused if made with another config or other data).
+        resume: continue from ``out/last.pt`` (refused if made with another config or other data, and where
+            ``out`` holds a run without a last.pt, unless ``overwrite``).
+        overwrite: train afresh over a run in ``out`` (its model.pt, last.pt and log.csv are removed first);
+            with ``resume``, only where it has no last.pt.
         progress: show a progress bar with the running losses (rank 0 only).
         on_step: called as ``on_step(epoch, batch)`` (0-based) after every optimizer step; for tests and
             monitoring, it must not touch torch's random state.
@@ -528,6 +538,8 @@ def train(
     rank, world, device = init_distributed(device)
     torch.manual_seed(config.seed)
     train_windows, val_windows, sweep_windows = prepare_windows(events, config, run.windows)
+    if len(train_windows) < world:  # a process without a window would make no optimizer step
+        raise DataError(f"{len(train_windows)} training windows for {world} processes: each needs one at least")
     fingerprint = dataset_fingerprint(events)
     normalization = Normalization.fit(train_windows, run.windows.courtesy_mode, run.windows.smooth)
     model = build_model(model_config, normalization).to(device)
@@ -535,7 +547,7 @@ def train(
     best_path = out / "model.pt"
     meta = {"run_config": run.to_dict(), "fingerprint": fingerprint}
 
-    state = _start_run(out, resume, meta, model, optimizer, config, (rank, world, device), sweep_windows)
+    state = _start_run(out, (resume, overwrite), meta, model, optimizer, config, (rank, world, device), sweep_windows)
     if rank == 0:
         write_run_config(out / CONFIG_FILE, run)
     if config.knob_only and model_config.conditioned:
