@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 from editfollower import __version__
 from editfollower.cli_commands import (
@@ -47,12 +47,8 @@ CHECKPOINT_HELP = "a trained checkpoint (model.pt), or a shipped model's name: d
 def _add_criteria(parser: argparse.ArgumentParser) -> None:
     """``extract``'s event criteria (:class:`~editfollower.data.Criteria`) as flags."""
     group = parser.add_argument_group("extraction criteria (docs/design.md defaults)")
-    group.add_argument(
-        "--min-duration", type=number(float, 0.0), default=15.0, metavar="S", help="shortest event [s] (15)"
-    )
-    group.add_argument(
-        "--min-gap", type=number(float), default=0.0, metavar="M", help="gap must stay above this [m] (0)"
-    )
+    group.add_argument("--min-duration", type=float, default=15.0, metavar="S", help="shortest event [s] (15)")
+    group.add_argument("--min-gap", type=float, default=0.0, metavar="M", help="gap must stay above this [m] (0)")
     group.add_argument("--allow-invalid", action="store_true", help="do not break events at invalid samples")
     group.add_argument("--ignore-lanes", action="store_true", help="keep events in which the follower changes lane")
 
@@ -73,9 +69,17 @@ def _add_run_flags(p: argparse.ArgumentParser, single: bool) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser with its errors in the package's form: one line, ``error: <verb>: <problem>``, status 2
+    (argparse prints its usage first; the verb's ``--help`` has it)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``editfollower`` argument parser."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="editfollower",
         description="Tunable car-following models with a discourtesy knob (EditFollower).",
     )
@@ -117,8 +121,8 @@ def _add_data_verbs(sub: Any) -> None:
         default="pool",
         help="pool: local processes; ray: Ray tasks, local or on the cluster of RAY_ADDRESS ([dist] extra) (pool)",
     )
-    p.add_argument(
-        "--workers", type=WORKERS, help="pool: processes, one file/recording each (1); ray: local CPUs (all)"
+    p.add_argument(  # its range is extract's check (one clear error there)
+        "--workers", type=int, help="pool: processes, one file/recording each (1); ray: local CPUs (all)"
     )
     p.add_argument(
         "--option", action="append", default=[], metavar="KEY=VALUE", help="source-specific option (repeatable)"
@@ -181,7 +185,7 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p.add_argument("--psi", help="psi factors of the training median, e.g. 0.5,1,1.5 (Edit_ models; default 0.5,1,1.5)")
     p.add_argument(
         "--platoon",
-        type=COUNT,
+        type=int,  # its range is check_fleet's (one clear error there)
         default=1,
         help="followers per psi, in a line (1; at most sim.simulate.MAX_PLATOON per psi and MAX_VEHICLES in all)",
     )

@@ -197,7 +197,7 @@ def _factors(text: str, flag: str = "--factors") -> tuple[float, ...]:
     except ValueError:
         raise EditFollowerError(f"{flag} must be numbers separated by commas, got {text!r}") from None
     if len(factors) < 2 or any(not (f > 0 and math.isfinite(f)) for f in factors):
-        raise EditFollowerError(f"{flag} needs at least two positive finite numbers, got {text!r}")
+        raise EditFollowerError(f"{flag} needs at least two positive numbers (finite), got {text!r}")
     return factors
 
 

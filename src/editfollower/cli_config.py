@@ -12,7 +12,7 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from editfollower.config import SECTIONS, ConfigError, check_field, flag_name
+from editfollower.config import SECTIONS, ConfigError, flag_name
 from editfollower.presets import FIXED, Settings, check_settings, merge, read_toml
 
 #: The field types a setting may have (the annotations of the config dataclasses) -> how a string reads as one.
@@ -123,16 +123,13 @@ def _add_field_flag(group: Any, section: str, f: dataclasses.Field) -> None:
 
 
 def _flag_reader(section: str, name: str) -> Callable[[str], Any]:
-    """argparse's ``type`` for a field: the string read as the field's type and checked against the field's
-    range (:func:`~editfollower.config.check_field`, what a stored configuration is checked with), a clear
-    error otherwise."""
-    f = next(f for f in dataclasses.fields(SECTIONS[section]) if f.name == name)
+    """argparse's ``type`` for a field: the string read as the field's type, a clear error otherwise. Its range
+    is checked where the configuration is built (:func:`~editfollower.config.check_field`, before any work), so
+    a flag, ``--set``, ``--config`` and a stored checkpoint are refused alike, with the same message."""
 
     def read(text: str) -> Any:
         try:
-            value = parse_value(section, name, text, flag_name(name))
-            check_field(f, value)
-            return value
+            return parse_value(section, name, text, flag_name(name))
         except ConfigError as error:
             raise argparse.ArgumentTypeError(str(error)) from None
 

@@ -91,10 +91,11 @@ def check_field(f: dataclasses.Field, value: Any) -> None:
         what = meta.get("what", "value")
         raise ConfigError(f"{where}: unknown {what} {value!r}; choose one of {', '.join(meta['choices'])}")
     numbers = value if isinstance(value, tuple | list) else (value,)
-    if any(isinstance(v, float) and not math.isfinite(v) for v in numbers):
-        raise ConfigError(f"{where} must be a finite number, got {value!r}")
-    if meta.get("weight") and not value >= 0:
+    finite = all(math.isfinite(v) for v in numbers if isinstance(v, float))
+    if meta.get("weight") and not (finite and value >= 0):
         raise ConfigError(f"{where} must be a finite number >= 0 (a loss weight), got {value:g}")
+    if not finite:
+        raise ConfigError(f"{where} must be a finite number, got {value!r}")
     if "min" in meta and not value >= meta["min"]:
         raise ConfigError(f"{where} must be at least {meta['min']:g}, got {value!r}")
     if "above" in meta and not value > meta["above"]:
