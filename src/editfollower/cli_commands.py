@@ -205,12 +205,15 @@ def cmd_controllability(args: argparse.Namespace) -> int:
     """Scale every test event's psi by each factor, generate, measure; numbers and figures into --out."""
     from editfollower.bundled.reference import resolve
     from editfollower.experiments.controllability import format_summary, run_controllability
+    from editfollower.models.checkpoint import load_checkpoint
 
     factors = _factors(args.factors)
     checkpoints = [resolve(c) for c in args.checkpoint]  # a shipped model's name ("default") is its file
     for given, checkpoint in zip(args.checkpoint, checkpoints, strict=True):
         if not checkpoint.exists():
             raise EditFollowerError(f"{given}: no such checkpoint file or directory")
+        if checkpoint.is_file():
+            load_checkpoint(checkpoint)  # a bad checkpoint is refused before the events are read
     events = _read_store(args.events)
     result = run_controllability(checkpoints, events, Path(args.out), factors=factors, split=args.split)
     print(format_summary(result))
@@ -288,8 +291,10 @@ def _is_loopback(host: str) -> bool:
 def cmd_export(args: argparse.Namespace) -> int:
     """The one-step policy of a checkpoint, with its state as inputs and outputs, as ONNX ([export] extra)."""
     from editfollower.control.export import export_checkpoint
+    from editfollower.models.checkpoint import load_checkpoint
 
-    result = export_checkpoint(args.checkpoint, args.output, max_steps=args.max_steps)
+    checkpoint = load_checkpoint(args.checkpoint)  # its settings checked before onnx loads (hundreds of MB)
+    result = export_checkpoint(checkpoint, args.output, max_steps=args.max_steps)
     print(f"step graph:  {result.step_path}\nbegin graph: {result.begin_path}")
     print(f"state: {', '.join(result.state)}")
     return 0

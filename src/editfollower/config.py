@@ -80,6 +80,11 @@ def flag_name(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def _shown(bound: float) -> str:
+    """A bound as a person reads it: an int whole (4294967295), a float short (0.5)."""
+    return str(bound) if isinstance(bound, int) else f"{bound:g}"
+
+
 def check_field(f: dataclasses.Field, value: Any) -> None:
     """The range, choice, weight and finiteness checks that field ``f``'s metadata declares, on ``value`` (already
     of the field's type); one ConfigError naming the field and its flag. The CLI's flags and the loaders of stored
@@ -97,11 +102,11 @@ def check_field(f: dataclasses.Field, value: Any) -> None:
     if not finite:
         raise ConfigError(f"{where} must be a finite number, got {value!r}")
     if "min" in meta and not value >= meta["min"]:
-        raise ConfigError(f"{where} must be at least {meta['min']:g}, got {value!r}")
+        raise ConfigError(f"{where} must be at least {_shown(meta['min'])}, got {value!r}")
     if "above" in meta and not value > meta["above"]:
-        raise ConfigError(f"{where} must be above {meta['above']:g}, got {value!r}")
+        raise ConfigError(f"{where} must be above {_shown(meta['above'])}, got {value!r}")
     if "max" in meta and not value <= meta["max"]:
-        raise ConfigError(f"{where} must be at most {meta['max']:g}, got {value!r}")
+        raise ConfigError(f"{where} must be at most {_shown(meta['max'])}, got {value!r}")
 
 
 def _check_fields(config: Any) -> None:
