@@ -135,7 +135,8 @@ def test_the_flags_and_the_stored_configurations_share_one_range():
 
 def test_events_too_short_for_a_window_are_an_error_not_a_model(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    events = [make_event(f"test/rec/{i}-0/0", n=30, follower=str(i), seed=i) for i in range(20)]  # 3 s: shorter than a 4 s history
+    # 3 s each: shorter than a 4 s history; one driver each, so the split has training and validation events
+    events = [make_event(f"test/rec/{i}-0/0", n=30, follower=str(i), seed=i) for i in range(20)]
     write_events(tmp_path / "short.parquet", events)
     before = snapshot(tmp_path)
     line = refused(["train", "short.parquet", "--model", "idm", "--courtesy", "none", "--out", "run"], capsys)
