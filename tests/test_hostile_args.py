@@ -82,6 +82,12 @@ ARGUMENT_CASES = [
     ([*TRAIN, "--history-s", "1e9"], "history_s (--history-s) must be at most 60"),
     ([*TRAIN, "--horizon-s", "nan"], "horizon_s (--horizon-s) must be a finite number"),
     ([*TRAIN, "--set", "train.epochs=0"], "epochs (--epochs) must be at least 1"),
+    ([*TRAIN, "--set", "windows.smooth=2"], "smooth (--smooth) must be odd"),
+    ([*TRAIN, "--request-range", "2,1"], "needs 0 < LO <= HI"),
+    (
+        ["train", "bundled", "--model", "transformer", "--courtesy", "none", "--hidden", "30", "--out", "run"],
+        "hidden (--hidden) 30 must be a multiple of heads (--heads) 4",
+    ),
     ([*TRAIN, "--set", "train.batch_size=true"], "cannot read 'true'"),
     ([*TRAIN, "--threads", "0"], "argument --threads: must be at least 1"),
     (["benchmark", "bundled", "--out", "b", "--seeds", "0"], "argument --seeds: must be at least 1"),

@@ -215,6 +215,8 @@ class ModelConfig:
         if self.psi_scale not in ("log", "linear"):
             raise ConfigError(f"psi_scale must be 'log' or 'linear', got {self.psi_scale!r}")
         _check_fields(self)
+        if self.name == "transformer" and self.hidden % self.heads:
+            raise ConfigError(f"hidden (--hidden) {self.hidden} must be a multiple of heads (--heads) {self.heads}")
         if self.knob_branch:
             correcting = self.name == "lstm_idm" and self.idm_per_step and self.idm_step_correction
             if not (correcting or self.name in ("lstm", "transformer")):
@@ -278,6 +280,8 @@ class WindowConfig:
 
     def __post_init__(self) -> None:
         _check_fields(self)
+        if self.smooth % 2 == 0:  # a centred window
+            raise ConfigError(f"smooth (--smooth) must be odd, got {self.smooth}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly form."""
