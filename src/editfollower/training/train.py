@@ -132,10 +132,15 @@ def resolve_device(name: str) -> torch.device:
 
 
 def prepare_windows(
-    events: Sequence[Event], config: TrainConfig, windows: WindowConfig | None = None
+    events: Sequence[Event], config: TrainConfig, windows: WindowConfig | None = None, processes: int = 1
 ) -> tuple[WindowBatch, WindowBatch, WindowBatch]:
     """(training windows with the stride, validation windows: each event's first window, validation windows with
-    the stride: what the knob sweep of :func:`validation_knob` runs on); ``windows`` None: the defaults."""
+    the stride: what the knob sweep of :func:`validation_knob` runs on); ``windows`` None: the defaults.
+
+    Raises:
+        DataError: a split without training or validation events, or fewer training windows than ``processes``
+        (training ranks): no event long enough, so no optimizer step could be made.
+    """
     windows = windows or WindowConfig()
     parts = split_events(events, config.split_seed)
     if not parts["train"] or not parts["val"]:
@@ -159,6 +164,8 @@ def prepare_windows(
     if config.max_windows is not None and len(train) > config.max_windows:
         keep = torch.randperm(len(train), generator=torch.Generator().manual_seed(config.seed))[: config.max_windows]
         train = train.select(keep.sort().values)
+    if len(train) < processes:  # a process without a window would make no optimizer step
+        raise DataError(f"{len(train)} training windows for {processes} processes: each needs one at least")
     return train, val, val_strided
 
 
@@ -520,11 +527,9 @@ def train(
         run: the architecture (``Edit_`` models need ``conditioned=True`` and a metric), the training settings
             and the windows.
         events: every event; the grouped split (``run.train.split_seed``) picks training and validation ones.
-        out: run directory (refused if it holds a run, unless ``resume``); its ``config.toml`` records ``run``.
-        resume: continue from ``out/last.pt`` (refused if made with another config or other data, and where
-            ``out`` holds a run without a last.pt, unless ``overwrite``).
-        overwrite: train afresh over a run in ``out`` (its model.pt, last.pt and log.csv are removed first);
-            with ``resume``, only where it has no last.pt.
+        out: run directory (its ``config.toml`` records ``run``); a run there is refused unless resumed or overwritten.
+        resume, overwrite: continue from ``out/last.pt`` (refused if made with another config or other data);
+            train afresh over a run in ``out`` (its files removed first; with ``resume``: one without last.pt).
         progress: show a progress bar with the running losses (rank 0 only).
         on_step: called as ``on_step(epoch, batch)`` (0-based) after every optimizer step; for tests and
             monitoring, it must not touch torch's random state.
@@ -534,17 +539,13 @@ def train(
     """
     model_config, config = run.model, run.train
     out = Path(out)
-    device = resolve_device(config.device)
-    rank, world, device = init_distributed(device)
+    rank, world, device = init_distributed(resolve_device(config.device))
     torch.manual_seed(config.seed)
-    train_windows, val_windows, sweep_windows = prepare_windows(events, config, run.windows)
-    if len(train_windows) < world:  # a process without a window would make no optimizer step
-        raise DataError(f"{len(train_windows)} training windows for {world} processes: each needs one at least")
+    train_windows, val_windows, sweep_windows = prepare_windows(events, config, run.windows, world)
     fingerprint = dataset_fingerprint(events)
     normalization = Normalization.fit(train_windows, run.windows.courtesy_mode, run.windows.smooth)
     model = build_model(model_config, normalization).to(device)
     optimizer = torch.optim.Adam(model.parameter_groups(config.lr))
-    best_path = out / "model.pt"
     meta = {"run_config": run.to_dict(), "fingerprint": fingerprint}
 
     state = _start_run(out, (resume, overwrite), meta, model, optimizer, config, (rank, world, device), sweep_windows)
@@ -581,7 +582,7 @@ def train(
         dist.barrier()  # when train() returns on any rank, rank 0's files are complete
     return TrainResult(
         out=out,
-        checkpoint=best_path,
+        checkpoint=out / "model.pt",
         best_epoch=state.best_epoch,
         best_val=state.best_val,
         epochs_run=state.epoch,
