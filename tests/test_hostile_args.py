@@ -9,6 +9,7 @@ the flag or the file, no traceback, nothing written or overwritten, within its t
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import os
 import resource
@@ -364,3 +365,35 @@ def test_the_shape_check_builds_nothing_and_draws_nothing(tmp_path):
     with pytest.raises(DataError, match="lacks the weights"):
         load_checkpoint(path)
     assert torch.equal(torch.rand(4), expected)
+
+
+def test_the_benchmark_still_retrains_a_run_killed_in_its_first_epoch(tmp_path):
+    """The benchmark keeps its resume behaviour: a run without train_result.json never finished, so one killed
+    between writing model.pt and last.pt in its first epoch trains afresh (and a finished one is reused)."""
+    from editfollower.data.synthetic import idm_population
+    from editfollower.experiments.benchmark import _training
+
+    run_dir = tmp_path / "idm"
+    run_dir.mkdir()
+    (run_dir / "model.pt").write_bytes(b"a model.pt from a killed first epoch")
+    run = RunConfig(ModelConfig("idm"), TrainConfig(epochs=1, max_windows=8, batch_size=8))
+    events = idm_population(20, duration_s=16.0, seed=3)[0]
+    figures, trained = _training(run_dir, run, events, False, lambda text: None)
+    assert trained and figures["epochs_run"] == 1 and (run_dir / "last.pt").is_file()
+    assert read_payload(run_dir / "model.pt")["format"] == "editfollower.checkpoint"
+    assert _training(run_dir, run, events, False, lambda text: None) == (figures, False)  # finished: reused
+
+
+def test_overwrite_without_resume_starts_afresh_over_a_run_with_last_pt(tmp_path):
+    from editfollower.data.synthetic import idm_population
+    from editfollower.training.train import train
+
+    events = idm_population(20, duration_s=16.0, seed=3)[0]
+    out = tmp_path / "run"
+    run = RunConfig(ModelConfig("idm"), TrainConfig(epochs=2, max_windows=8, batch_size=8))
+    train(run, events, out, progress=False)
+    with pytest.raises(EditFollowerError, match="pass resume"):
+        train(run, events, out, progress=False)
+    again = train(dataclasses.replace(run, train=TrainConfig(epochs=1, max_windows=8, batch_size=8)), events, out,
+                  overwrite=True, progress=False)  # fmt: skip
+    assert again.epochs_run == 1 and len((out / "log.csv").read_text().splitlines()) == 2
