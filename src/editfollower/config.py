@@ -87,8 +87,8 @@ def _shown(bound: float) -> str:
 
 def check_field(f: dataclasses.Field, value: Any) -> None:
     """The range, choice, weight and finiteness checks that field ``f``'s metadata declares, on ``value`` (already
-    of the field's type); one ConfigError naming the field and its flag. The CLI's flags and the loaders of stored
-    configurations call it alike, so both refuse the same values."""
+    of the field's type); one ConfigError naming the field and its flag. Every config dataclass runs it when built,
+    so a flag, ``--set``, ``--config`` and a stored checkpoint or run are refused alike, with the same message."""
     meta, where = f.metadata, f"{f.name} ({flag_name(f.name)})"
     if value is None:
         return
