@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -216,8 +217,8 @@ def _factors(text: str, flag: str = "--factors") -> tuple[float, ...]:
         factors = tuple(float(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise EditFollowerError(f"{flag} must be numbers separated by commas, got {text!r}") from None
-    if len(factors) < 2 or any(not f > 0 for f in factors):
-        raise EditFollowerError(f"{flag} needs at least two positive numbers, got {text!r}")
+    if len(factors) < 2 or any(not (f > 0 and math.isfinite(f)) for f in factors):
+        raise EditFollowerError(f"{flag} needs at least two positive numbers (finite), got {text!r}")
     return factors
 
 
@@ -225,12 +226,15 @@ def cmd_controllability(args: argparse.Namespace) -> int:
     """Scale every test event's psi by each factor, generate, measure; numbers and figures into --out."""
     from editfollower.bundled.reference import resolve
     from editfollower.experiments.controllability import format_summary, run_controllability
+    from editfollower.models.checkpoint import load_checkpoint
 
     factors = _factors(args.factors)
     checkpoints = [resolve(c) for c in args.checkpoint]  # a shipped model's name ("default") is its file
     for given, checkpoint in zip(args.checkpoint, checkpoints, strict=True):
         if not checkpoint.exists():
             raise EditFollowerError(f"{given}: no such checkpoint file or directory")
+        if checkpoint.is_file():
+            load_checkpoint(checkpoint)  # a bad checkpoint is refused before the events are read
     out = check_output(args.out, "dir")
     check_outputs_apart([out], [args.events])
     with output_lock(out):
@@ -315,9 +319,11 @@ def _is_loopback(host: str) -> bool:
 def cmd_export(args: argparse.Namespace) -> int:
     """The one-step policy of a checkpoint, with its state as inputs and outputs, as ONNX ([export] extra)."""
     from editfollower.control.export import check_export_outputs, export_checkpoint
+    from editfollower.models.checkpoint import load_checkpoint
 
     check_export_outputs(args.output, [args.checkpoint])  # before loading or tracing: nothing stray on a refusal
-    result = export_checkpoint(args.checkpoint, args.output, max_steps=args.max_steps)
+    checkpoint = load_checkpoint(args.checkpoint)  # its settings checked before onnx loads (hundreds of MB)
+    result = export_checkpoint(checkpoint, args.output, max_steps=args.max_steps)
     print(f"step graph:  {result.step_path}\nbegin graph: {result.begin_path}")
     print(f"state: {', '.join(result.state)}")
     return 0
@@ -408,8 +414,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             baseline = resolve(args.model, None, baseline_settings(settings), preset=False)
             name = baseline.run.model.display_name
             print(f"training its baseline {name} first (reused if done) -> {out / 'baseline'}")
-            _train_and_say(baseline.run, events, out / "baseline", True, args.quiet)
-        _train_and_say(resolved.run, events, out, args.resume, args.quiet)
+            _train_and_say(baseline.run, events, out / "baseline", (True, args.overwrite), args.quiet)
+        _train_and_say(resolved.run, events, out, (args.resume, args.overwrite), args.quiet)
     return 0
 
 
@@ -425,11 +431,12 @@ def _checked_run_dir(out: str, events: str) -> Path:
     return checked
 
 
-def _train_and_say(run: Any, events: list, out: Path, resume: bool, quiet: bool) -> None:
-    """Train ``run`` into ``out`` and print what was kept."""
+def _train_and_say(run: Any, events: list, out: Path, resume: tuple[bool, bool], quiet: bool) -> None:
+    """Train ``run`` into ``out`` (``resume``: resume, overwrite, as :func:`~editfollower.training.train.train`
+    takes them) and print what was kept."""
     from editfollower.training.train import train
 
-    result = train(run, events, out, resume=resume, progress=not quiet)
+    result = train(run, events, out, resume=resume[0], overwrite=resume[1], progress=not quiet)
     knob = ""
     if run.model.conditioned and run.train.selection == "knob":
         knob = (
