@@ -41,6 +41,7 @@ gaps are checked on what the loader stores.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -77,6 +78,9 @@ ABSURD_ACCELERATION = 10.0 * MAX_ACCELERATION  # [m/s^2]
 #: motorway speed moves 30 m between samples, too coarse for car-following dynamics (the sources sample at
 #: 10-25 Hz).
 DT_RANGE = (1e-3, 1.0)  # [s]
+#: Vehicle length range [m] of what a store holds (NaN: unknown). Above 0, and at most twice the 25 m road train
+#: the gap range allows for: a longer "vehicle" is a value in another unit or a damaged one.
+LENGTH_RANGE = (0.0, 50.0)  # [m]
 
 
 def check_plausible(
@@ -212,6 +216,29 @@ def check_events(path: str | Path, events: Iterable[Event]) -> None:
             dt=event.dt,
             what=f"event {event.event_id}",
         )
+
+
+def check_event_fields(path: str | Path, events: Iterable[Event]) -> None:
+    """Refuse events whose scalars no recording gives: a non-finite start time ``t0``, or a vehicle length
+    (``follower_length``, ``leader_length``) that is neither NaN (unknown) nor in :data:`LENGTH_RANGE`.
+
+    The event store runs it on write and on read, so a crafted store cannot carry what no loader would store.
+
+    Raises:
+        DataError: naming the file, the event, the field and its value.
+    """
+    low, high = LENGTH_RANGE
+    for event in events:
+        if not math.isfinite(event.t0):
+            raise DataError(f"event {event.event_id} has start time t0 = {event.t0!r}: not a finite number of s", path)
+        for name in ("follower_length", "leader_length"):
+            value = getattr(event, name)
+            if not math.isnan(value) and not low < value <= high:
+                raise DataError(
+                    f"event {event.event_id} has {name} {value:.6g} m, outside the plausible ({low:g}, {high:g}] m "
+                    "(NaN for unknown)",
+                    path,
+                )
 
 
 def _check_speed(path: str | Path, speed: np.ndarray | float, low: float, label: str, unit: str, reason: str) -> None:

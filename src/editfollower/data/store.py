@@ -35,7 +35,7 @@ from editfollower.core.errors import DataError, SchemaError
 from editfollower.core.files import atomic_write
 from editfollower.core.types import Event
 from editfollower.data.common import Criteria
-from editfollower.data.plausibility import check_events
+from editfollower.data.plausibility import check_event_fields, check_events
 
 SCHEMA_NAME = "editfollower.events"
 SCHEMA_VERSION = 1
@@ -99,6 +99,7 @@ def write_events(path: str | Path, events: Sequence[Event], metadata: dict[str, 
     ids = [e.event_id for e in events]
     if len(set(ids)) != len(ids):
         raise DataError("refusing to write a store with duplicate event ids", path)
+    check_event_fields(path, events)  # what the reader refuses is never written
     table = events_to_table(events, metadata)
     # the same events give the same bytes: a resumed parts directory equals an uninterrupted one; page checksums
     # let a read tell a flipped bit from data
@@ -115,7 +116,19 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     """
     if Path(path).is_dir():
         return dict(read_manifest(path, complete=True)["metadata"])
-    return json.loads(_check_schema(path, _open(path).schema_arrow)["metadata"])
+    return _stamped_metadata(path, _check_schema(path, _open(path).schema_arrow))
+
+
+def _stamped_metadata(path: str | Path, stamp: dict[str, str]) -> dict[str, Any]:
+    """The metadata dict of a store file's schema stamp, refused (a DataError naming the file) unless it is a JSON
+    object."""
+    try:
+        metadata = json.loads(stamp.get("metadata", "{}"))
+    except ValueError as error:
+        raise DataError(f"the store's metadata stamp is not JSON ({error})", path) from None
+    if not isinstance(metadata, dict):
+        raise DataError(f"the store's metadata stamp is a JSON {type(metadata).__name__}, not an object", path)
+    return metadata
 
 
 def read_events(path: str | Path) -> list[Event]:
@@ -126,22 +139,50 @@ def read_events(path: str | Path) -> list[Event]:
         SchemaError: the file is not an editfollower event store, or of another schema version.
     """
     path = Path(path)
-    if path.is_dir():
-        manifest = read_manifest(path, complete=True)
-        return [event for name in manifest["parts"] for event in _read_file(path / name)]
-    return _read_file(path)
+    if not path.is_dir():
+        return _read_file(path)
+    manifest = read_manifest(path, complete=True)
+    events = [event for name in manifest["parts"] for event in _read_file(path / name)]
+    _refuse_duplicates(path, [e.event_id for e in events])  # each part is unique; so must the whole be
+    return events
+
+
+def _refuse_duplicates(path: str | Path, ids: Sequence[str]) -> None:
+    """Refuse a store whose event ids repeat (the writers refuse to write one; ``event:...#id`` needs them unique)."""
+    seen: set[str] = set()
+    for event_id in ids:
+        if event_id in seen:
+            raise DataError(f"event id {event_id!r} occurs more than once: a crafted or merged store?", path)
+        seen.add(event_id)
+
+
+def _check_values(path: str | Path, table: pa.Table) -> None:
+    """Refuse a table holding a null (a scalar, a list, or a list's element): the writer never stores one."""
+    for name in table.column_names:
+        column = table.column(name)
+        nulls = column.null_count
+        if not nulls and name in ARRAY_FIELDS:
+            nulls = sum(chunk.values.null_count for chunk in column.chunks)
+        if nulls:
+            raise DataError(f"column {name} holds {nulls} null value(s): not written by editfollower", path)
 
 
 def _read_file(path: Path) -> list[Event]:
     """The events of one store file, refused whole (a DataError naming it) if any part of it does not decode
     or any stored value is implausible (:mod:`editfollower.data.plausibility`)."""
     file = _open(path)
-    _check_schema(path, file.schema_arrow)
+    _stamped_metadata(path, _check_schema(path, file.schema_arrow))
     try:
-        events = _decode(file.read())
+        table = file.read()
+        _check_values(path, table)
+        events = _decode(table)
+    except DataError:
+        raise
     except (pa.ArrowException, OSError, UnicodeDecodeError, ValueError, TypeError) as error:
         raise DataError(f"cannot read the event store ({type(error).__name__}: {error})", path) from None
+    _refuse_duplicates(path, [e.event_id for e in events])
     check_events(path, events)
+    check_event_fields(path, events)
     return events
 
 
@@ -168,9 +209,13 @@ def read_event_ids(path: str | Path) -> list[str]:
     file = _open(path)
     _check_schema(path, file.schema_arrow)
     try:
-        return file.read(columns=["event_id"]).column("event_id").to_pylist()
+        table = file.read(columns=["event_id"])
     except (pa.ArrowException, OSError) as error:
         raise DataError(f"cannot read the event store ({error})", path) from None
+    _check_values(path, table)
+    ids = table.column("event_id").to_pylist()
+    _refuse_duplicates(path, ids)
+    return ids
 
 
 def _open(path: str | Path) -> pq.ParquetFile:
@@ -197,6 +242,10 @@ def _check_schema(path: str | Path, schema: pa.Schema) -> dict[str, str]:
     missing = [f.name for f in SCHEMA if f.name not in schema.names]
     if missing:
         raise SchemaError(f"event store lacks column(s) {', '.join(missing)}", path)
+    for expected in SCHEMA:
+        found = schema.field(expected.name).type
+        if found != expected.type:
+            raise SchemaError(f"column {expected.name} is of type {found}, the event store's is {expected.type}", path)
     return stamp
 
 
@@ -247,6 +296,7 @@ def read_manifest(directory: str | Path, complete: bool = False) -> dict[str, An
             f"{SCHEMA_VERSION}: re-extract the events with this version",
             directory,
         )
+    _check_manifest(path, manifest)
     if complete and not manifest.get("complete"):
         raise DataError(
             "the extraction into this parts directory has not finished (interrupted?): run the same "
@@ -254,6 +304,25 @@ def read_manifest(directory: str | Path, complete: bool = False) -> dict[str, An
             directory,
         )
     return manifest
+
+
+def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
+    """Refuse a manifest not of the form :func:`write_manifest` writes: ``complete`` a bool, ``metadata`` an object,
+    ``parts`` a list of distinct part file names, each a file directly in the manifest's folder."""
+    if not isinstance(manifest.get("complete"), bool):
+        raise DataError(f"the manifest's 'complete' is {manifest.get('complete')!r}, not true or false", path)
+    if not isinstance(manifest.get("metadata"), dict):
+        raise DataError("the manifest's 'metadata' is not a JSON object", path)
+    parts = manifest.get("parts")
+    if not isinstance(parts, list):
+        raise DataError(f"the manifest's 'parts' is {parts!r}, not a list of part file names", path)
+    folder = path.parent.resolve()
+    for name in parts:
+        # a name is a bare part-*.parquet (no separator, so no '..' or absolute path), and no link leads out
+        if not isinstance(name, str) or not _PART.fullmatch(name) or (folder / name).resolve().parent != folder:
+            raise DataError(f"the manifest names {name!r}, not a part file inside {folder}", path)
+    if len(set(parts)) != len(parts):
+        raise DataError("the manifest names a part more than once", path)
 
 
 def write_manifest(
