@@ -6,8 +6,11 @@ driver (:mod:`editfollower.data.extract`) puts them back in unit order.
 
 from __future__ import annotations
 
+import atexit
 import logging
 import os
+import threading
+import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -20,6 +23,25 @@ from editfollower.data.common import Criteria
 from editfollower.data.units import INTERNAL_ERROR, Skipped, UnitResult, UnitTask, run_unit
 
 ENGINES = ("pool", "ray")
+#: How often [s] a pool worker looks whether its parent is still alive.
+PARENT_POLL_S = 0.2
+
+
+def watch_parent(interval: float = PARENT_POLL_S) -> None:
+    """End this process as soon as its parent is gone (a pool worker's initializer).
+
+    A ``kill -9`` of the extraction runs no clean-up, so its workers would otherwise run their units to the end
+    and then wait on a queue nobody reads. A daemon thread polls ``os.getppid()`` every ``interval`` seconds: a
+    change means the parent died (the orphan was adopted by init or a subreaper) and the worker exits at once.
+    """
+    parent = os.getppid()
+
+    def poll() -> None:
+        while os.getppid() == parent:
+            time.sleep(interval)
+        os._exit(1)  # no clean-up to run: the parent that would read the results is gone
+
+    threading.Thread(target=poll, name="editfollower-parent-watch", daemon=True).start()
 
 
 def unit_results(
@@ -43,7 +65,7 @@ def unit_results(
 def _pool_results(
     tasks: Sequence[UnitTask], criteria: Criteria, options: dict[str, Any], workers: int
 ) -> Iterator[UnitResult]:
-    pool = ProcessPoolExecutor(max_workers=workers)
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=watch_parent)
     try:
         # no list of the futures is kept: a unit's events are freed once consumed (parts stream to disk)
         for future in as_completed([pool.submit(run_unit, task, criteria, options) for task in tasks]):
@@ -80,6 +102,7 @@ def _ray_results(
     if started:
         local = {} if os.environ.get("RAY_ADDRESS") else {"num_cpus": workers}
         ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR, **local)
+        atexit.register(ray.shutdown)  # an exit through an error or a signal handler still stops the local Ray
     remote = ray.remote(num_cpus=1)(run_unit)
     criteria_ref, options_ref = ray.put(criteria), ray.put(options)
     limit = max(4, 2 * int(ray.cluster_resources().get("CPU", 1)))
