@@ -441,8 +441,8 @@ class Follower:
 
         Raises:
             ObservationError: NaN, infinite or negative values, a speed above :data:`MAX_SPEED` or a gap above
-                :data:`MAX_GAP`, something that is not a number, or shapes that do not fit N. Nothing of a refused
-                step is kept (the model, its history and the filter are as before it).
+                :data:`MAX_GAP`, something that is not a number, empty arrays, or shapes that do not fit N. Nothing
+                of a refused step is kept (the model, its history and the filter are as before it).
         """
         if v_follower is None or v_leader is None or v_ego is not None or v_lead is not None:
             v_follower, v_leader = renamed_speeds(v_follower, v_leader, v_ego, v_lead)
@@ -485,6 +485,8 @@ class Follower:
             except ValueError:
                 shapes = f"{gap_a.shape}, {follower_a.shape}, {leader_a.shape}"
                 raise ObservationError(f"gap, v_follower and v_leader shapes {shapes} do not broadcast") from None
+        if gap_a.ndim and not gap_a.shape[0]:  # empty arrays broadcast to no vehicle at all
+            raise ObservationError("gap, v_follower and v_leader are empty: an observation needs one vehicle or more")
         for name, array in (("gap", gap_a), ("v_follower", follower_a), ("v_leader", leader_a)):
             # two reductions, no temporaries: min is NaN (and fails >= 0) if any value is NaN
             if array.size and not (array.min() >= 0.0 and array.max() <= LIMITS[name][0]):

@@ -2,10 +2,11 @@
 rest.
 
 An observation is a gap [m] and two speeds [m/s], scalars or (N,) arrays, or a recorded history (H, 4) or
-(N, H, 4) in :class:`~editfollower.core.types.Feature` order. NaN, infinite, negative and physically implausible values
-(a speed above :data:`MAX_SPEED`, a gap above :data:`MAX_GAP`), what is not a number and shapes that do not fit
-raise :class:`ObservationError` (a ``ValueError`` and an :class:`~editfollower.core.errors.EditFollowerError`), naming
-the vehicle and the value, before anything reaches the model, its rolling history or the safety filter.
+(N, H, 4) in :class:`~editfollower.core.types.Feature` order. NaN, infinite, negative and physically implausible
+values (a speed above :data:`MAX_SPEED`, a gap above :data:`MAX_GAP`), what is not a number, empty arrays and shapes
+that do not fit raise :class:`ObservationError` (a ``ValueError`` and an
+:class:`~editfollower.core.errors.EditFollowerError`), naming the vehicle and the value, before anything reaches
+the model, its rolling history or the safety filter.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def checked_history(history: Any, h: int) -> np.ndarray:
         raise ObservationError("history must be an array of numbers, (H, 4) or (N, H, 4)") from None
     if array.ndim == 2:
         array = array[None]
-    if array.ndim != 3 or array.shape[2] != N_STATE_FEATURES or array.shape[1] < 1:
+    if array.ndim != 3 or array.shape[2] != N_STATE_FEATURES or array.shape[1] < 1 or array.shape[0] < 1:
         raise ObservationError(f"history must be (H, 4) or (N, H, 4), got shape {np.shape(history)}")
     for name, column in (("gap", Feature.GAP), ("v_leader", Feature.V_LEADER), ("v_follower", Feature.V_FOLLOWER)):
         check_values(f"history {name}", array[:, :, column], *LIMITS[name])
