@@ -36,10 +36,12 @@ becomes its own recording ``<stem>/<Location>/<UTC start of its frame clock>``, 
 
 Units are checked, not assumed: the median ``v_length`` must look like feet (cars are 14-16 ft; a median below
 8 means the file is already in metres: pass ``units="m"``), speeds and accelerations after conversion must be plausible
-(:mod:`editfollower.data.plausibility`), and ``v_Vel`` must agree with the frame-to-frame motion of ``Local_Y`` within a
-factor of 2 (a speed column in m/s or mph against positions in feet fails this). A km/h column read as ft/s is
-only 10 % off and cannot be told from the values: such a file passes unnoticed. ``v_Vel`` is derived from noisy
-positions, so it may read a little below 0 at standstill: within the standstill tolerance it is stored as 0.
+(:mod:`editfollower.data.plausibility`), and ``v_Vel`` must agree with the frame-to-frame motion of ``Local_Y``
+(summed along each track, within :data:`SPEED_POSITION_RATIO`): a speed column in mph (a ratio of 1.47) or m/s
+against positions in feet is refused with a message naming the unit it looks like, never stored. A km/h column
+read as ft/s is only 10 % off and cannot be told from the values: such a file passes unnoticed. ``v_Vel`` is
+derived from noisy positions, so it may read a little below 0 at standstill: within the standstill tolerance it is
+stored as 0.
 ``v_Acc`` is the release's own column and keeps the strict limit.
 """
 
@@ -84,7 +86,12 @@ CLASSES = {1: "Motorcycle", 2: "Car", 3: "Truck"}
 #: a file whose median vehicle length is below this, read as feet, is in metres (and above it, read as metres,
 #: in feet): no fleet's median vehicle is 8 ft (2.4 m) or 8 m long
 LENGTH_UNIT_THRESHOLD = 8.0
-SPEED_POSITION_RATIO = (0.5, 2.0)  # accepted range of (Local_Y motion) / (v_Vel * dt)
+#: accepted range of (Local_Y motion) / (v_Vel * dt). In one unit the ratio is 1 up to noise; mph beside feet gives
+#: 5280 / 3600 = 1.47, m/s beside feet 3.28 (and their inverses for feet beside metres), all outside it. km/h beside
+#: feet (0.91 ft/s per km/h, a ratio of 1.10) cannot be told from noise.
+SPEED_POSITION_RATIO = (0.8, 1.25)
+#: the speed units a mismatch is named after: ft/s (or m/s) per unit -> its name, for the message
+SPEED_UNIT_RATIOS = {5280 / 3600: "mph", 1 / FOOT: "m/s", 1000 / 3600 / FOOT: "km/h"}
 UNITS = {"ft": FOOT, "m": 1.0}
 
 
@@ -173,25 +180,33 @@ def check_length_unit(length: np.ndarray, units: str, path: Path) -> None:
         )
 
 
-def check_speed_matches_positions(y: np.ndarray, v: np.ndarray, step: np.ndarray, path: Path) -> None:
-    """Refuse a speed column whose unit differs from the positions' (both in the file's units).
+def check_speed_matches_positions(
+    y: np.ndarray, v: np.ndarray, step: np.ndarray, direction: np.ndarray, path: Path
+) -> None:
+    """Refuse a speed column whose unit differs from the positions' (both in the file's units), naming the unit
+    the ratio of the two points to (mph, m/s or km/h).
 
     Args:
         y: (N,) ``Local_Y`` sorted by vehicle and frame.
         v: (N,) ``v_Vel`` in the same order.
         step: (N-1,) True where row i+1 is the same vehicle one frame after row i.
+        direction: (N,) +1 or -1, the row's direction of travel (:func:`track_direction`).
     """
     moving = step & (v[:-1] > 1.0) & (v[1:] > 1.0)
     if moving.sum() < 20:
         return
-    travelled = np.abs(np.diff(y))[moving].sum()
-    implied = ((v[:-1] + v[1:]) / 2)[moving].sum() * DT
-    ratio = float(travelled / implied)
+    # signed motion along the track: position noise cancels in the sum (absolute steps would add it up)
+    travelled = abs(float((np.diff(y) * direction[:-1])[moving].sum()))
+    implied = float(((v[:-1] + v[1:]) / 2)[moving].sum()) * DT
+    ratio = travelled / implied
     low, high = SPEED_POSITION_RATIO
     if not low <= ratio <= high:
+        factor, unit = min((abs(np.log(ratio / k)), name) for k, name in SPEED_UNIT_RATIOS.items())
+        hint = f" (a ratio of {ratio:.2f} is what {unit} beside feet gives)" if factor < 0.1 else ""
         raise DataError(
             f"v_Vel disagrees with the motion of Local_Y: vehicles move {ratio:.2f} times the distance their speed "
-            "implies, so speeds and positions are in different units (m/s, mph or km/h against feet?)",
+            f"implies, so speeds and positions are in different units{hint}; convert v_Vel to the positions' "
+            "unit per second (ft/s, or m/s with units=m)",
             path,
         )
 
@@ -314,10 +329,10 @@ def load_unit(
 
     same_track = (group[1:] == group[:-1]) & (vehicle[1:] == vehicle[:-1])
     step = same_track & (np.diff(frame) == 1)
-    check_speed_matches_positions(c["Local_Y"], c["v_Vel"], step, path)
+    direction = track_direction(same_track, c["Local_Y"])
+    check_speed_matches_positions(c["Local_Y"], c["v_Vel"], step, direction, path)
 
     leader_row, found = leader_rows(group, vehicle, frame, c["Preceding"].astype(np.int64), path)
-    direction = track_direction(same_track, c["Local_Y"])
     front_to_front = direction * (c["Local_Y"][leader_row] - c["Local_Y"])  # [file units]
     gap = (front_to_front - c["v_Length"][leader_row]) * to_m  # [m]
     ok = found & (gap > criteria.min_gap)  # speeds are >= 0: checked above
