@@ -19,6 +19,7 @@ import torch
 
 from editfollower.config import ANCHORS, HISTORY_S, HORIZON_S, HZ  # the window's one definition, torch-free
 from editfollower.core.discourtesy import METRICS, MODES, discourtesy, history_psi
+from editfollower.core.errors import DataError
 from editfollower.core.types import Event
 
 ARRAYS = ("gap", "v_follower", "v_leader", "a_follower", "a_leader")
@@ -140,7 +141,12 @@ def make_windows(
             index.append(i)
             starts.append(start)
     if not index:
-        raise ValueError(f"no event is long enough for a window of {history_s:g} s history at {hz:g} Hz")
+        # a DataError (a ValueError) so that every verb reports it as the data's problem, without a traceback
+        longest = max((e.n_samples * e.dt for e in events), default=0.0)
+        raise DataError(
+            f"no event is long enough for a window of {history_s:g} s history at {hz:g} Hz (the longest of "
+            f"{len(events)} event(s) lasts {longest:g} s): use longer events or a shorter --history-s"
+        )
     as_tensor = lambda rows: torch.as_tensor(np.stack(rows), dtype=dtype)  # noqa: E731
     speed, gap = as_tensor(rows_speed), as_tensor(rows_gap)
     mask = torch.as_tensor(np.stack(rows_mask))
