@@ -481,6 +481,14 @@ def test_benchmark_end_to_end_and_resume(events, tmp_path):
     )
     assert any("Edit_LSTM_IDM" in d for d in differs) and any("Edit_IDM" in d for d in differs)
     assert (out / "runs/seed0/idm/model.pt").stat().st_mtime_ns == stamp
+    # the lines above the tables name the settings the kept runs were trained with, not this invocation's alone
+    note = "Runs kept from an earlier invocation were trained with other settings than these: see their lines"
+    assert note not in first.results().about and note in second.results().about
+    kept_lines = [line for line in second.results().about if "kept run(s) of seed 0 trained with" in line]
+    assert len(kept_lines) == 2 and all(line.startswith("- Edit_") for line in kept_lines)
+    now, kept_text = zip(*(line.split("; kept run(s) of seed 0 trained with ") for line in kept_lines), strict=True)
+    assert all(f"train.extra_requests={TrainConfig.extra_requests + 1}" in text for text in now)
+    assert not any("extra_requests" in text for text in kept_text)
     assert [r["spacing_mse"] for r in second.records] == [r["spacing_mse"] for r in first.records]
 
     lines.clear()

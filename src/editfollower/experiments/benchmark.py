@@ -116,6 +116,7 @@ class Setup:
         ones, nested by section: model, train and windows).
         warm_start: Edit_ runs start from their same-seed baseline. configs: every run's resolved configuration,
         one line per (architecture, metric): ``"Edit_LSTM (headway): preset ..., train.lr=0.003, ..."``.
+        kept_differ: some runs kept from an earlier invocation were configured otherwise (their lines say how).
     """
 
     runs: int
@@ -128,6 +129,7 @@ class Setup:
     shared_config: dict[str, Any]
     warm_start: bool = False
     configs: tuple[str, ...] = ()
+    kept_differ: bool = False
 
 
 @dataclass(frozen=True)
@@ -157,6 +159,11 @@ class BenchmarkResult:
             f"{self.evaluated} evaluated, {self.skipped} skipped; "
             f"training time summed over all runs: {train_minutes:.1f} min.",
             f"Shared training config: {json.dumps(s.shared_config)}",
+            *(
+                ["Runs kept from an earlier invocation were trained with other settings than these: see their lines"]
+                if s.kept_differ
+                else []
+            ),
             f"Edit_ runs start from: {'their same-seed baseline (warm start)' if s.warm_start else 'a fresh init'}",
             "Each run's resolved configuration (fields that differ from the defaults; seed and split_seed are the"
             " run's split seed, budget_minutes its share):",
@@ -324,17 +331,40 @@ def resolve_spec(
     return dataclasses.replace(resolved, run=dataclasses.replace(resolved.run, train=train_config))
 
 
+def _shared_fields(run: RunConfig, conditioned: bool = True) -> list[str]:
+    """The fields of ``run`` that differ from the defaults, less a run's own (its seeds and its budget share) and,
+    for a baseline (not ``conditioned``), those only Edit_ training reads."""
+    ignored = PER_RUN_KEYS if conditioned else PER_RUN_KEYS + TrainConfig.EDIT_ONLY
+    own = ("train.seed=", "train.split_seed=", "train.budget_minutes=", *(f"train.{k}=" for k in ignored))
+    return [d for d in differences(run) if not d.startswith(own)]
+
+
 def _config_lines(
-    models: Sequence[str], metrics: Sequence[str], resolve_one: Callable[[RunSpec], Resolved]
-) -> tuple[str, ...]:
+    runs: Sequence[RunSpec], metrics: Sequence[str], resolve_one: Callable[[RunSpec], Resolved], out: Path
+) -> tuple[tuple[str, ...], bool]:
     """``"Edit_LSTM (headway): preset ...; model.request=relative, ..."`` for every (architecture, metric) of the
-    plan: its preset and the fields of its resolved configuration that differ from the defaults."""
-    lines = []
-    for spec in [RunSpec(name, metric, 0) for metric in (None, *metrics) for name in models]:
-        resolved = resolve_one(spec)
-        fields = [d for d in differences(resolved.run) if not d.startswith(("train.seed=", "train.split_seed="))]
-        lines.append(f"{spec.label}: {resolved.describe()}; {', '.join(fields) or 'defaults'}")
-    return tuple(lines)
+    plan: its preset and the fields of its resolved configuration that differ from the defaults; and whether any
+    run kept from an earlier invocation (its ``run.json``) was configured otherwise, which its line then says
+    (with that run's own fields), so that no line claims settings a kept run was not trained with."""
+    models = [r.name for r in runs if r.seed == runs[0].seed and r.metric is None]
+    lines, kept_differ = [], False
+    for first in [RunSpec(name, metric, 0) for metric in (None, *metrics) for name in models]:
+        resolved = resolve_one(first)
+        fields = _shared_fields(resolved.run)
+        line = f"{first.label}: {resolved.describe()}; {', '.join(fields) or 'defaults'}"
+        kept: dict[tuple[str, ...], list[str]] = {}
+        for spec in [r for r in runs if (r.name, r.metric) == (first.name, first.metric)]:
+            path = out / "runs" / spec.run_id / "run.json"
+            if not path.is_file():
+                continue
+            saved = _shared_fields(load_run_config(_read_json(path), path), first.conditioned)
+            if saved != _shared_fields(resolved.run, first.conditioned):
+                kept.setdefault(tuple(saved), []).append(str(spec.seed))
+        for saved, seeds in kept.items():
+            line += f"; kept run(s) of seed {', '.join(seeds)} trained with {', '.join(saved) or 'defaults'} instead"
+        kept_differ |= bool(kept)
+        lines.append(line)
+    return tuple(lines), kept_differ
 
 
 def _run_settings(
@@ -473,8 +503,8 @@ def run_benchmark(
     fingerprint = dataset_fingerprint(events)
     resolve_one = lambda spec: resolve_spec(spec, out, settings, shared, presets, warm_start)  # noqa: E731
     epochs = resolve_one(RunSpec(runs[0].name, None, 0)).run.train.epochs
-    lines = _config_lines([r.name for r in runs if r.seed == first_seed and r.metric is None], metrics, resolve_one)
-    asked = (tuple(models), tuple(metrics), budget_minutes, merge(shared, settings), warm_start, lines)
+    lines, kept_differ = _config_lines(runs, metrics, resolve_one, out)
+    asked = (tuple(models), tuple(metrics), budget_minutes, merge(shared, settings), warm_start, lines, kept_differ)
     setup = Setup(len(runs), seeds, len(events), fingerprint, *asked)
     trained = skipped = evaluated = 0
     pending = [spec for spec in mine if not _finished(out / "runs" / spec.run_id)]
