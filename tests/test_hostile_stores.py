@@ -234,6 +234,14 @@ def test_cli_info_on_a_manifest_whose_parts_are_numbers(parts, tmp_path):
     assert snapshot(tmp_path) == before
 
 
+def test_cli_simulate_with_a_lead_from_a_store_of_duplicate_ids_is_refused(follower_checkpoint, tmp_path):
+    path = crafted(tmp_path / "in" / "twice.parquet", replace("event_id", ["a", "b", "a"]))
+    out = tmp_path / "sim"
+    run = cli("simulate", str(follower_checkpoint), "--lead", f"event:{path}#a", "--out", str(out))
+    clean_cli_error(run, path, "event id 'a' occurs more than once")
+    assert not out.exists()
+
+
 # -------------------------------------------------------------------------------------------------- NGSIM units
 
 
@@ -354,3 +362,8 @@ def test_train_on_a_store_of_one_sample_events_says_so_cleanly(tmp_path):
     (line,) = [line for line in run.stderr.splitlines() if line.startswith("error: ")]
     assert "no event is long enough for a window of 4 s history" in line and "lasts 0.1 s" in line
     assert not out.exists() or not any(out.iterdir())
+    bench = tmp_path / "bench"
+    run = cli("benchmark", str(path), "--out", str(bench), "--seeds", "1", "--models", "lstm", "--epochs", "1")
+    assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    assert "error: no event is long enough for a window of 4 s history" in run.stderr
+    assert not list(bench.rglob("model.pt"))
