@@ -25,6 +25,12 @@ from editfollower.data.units import INTERNAL_ERROR, Skipped, UnitResult, UnitTas
 ENGINES = ("pool", "ray")
 #: How often [s] a pool worker looks whether its parent is still alive.
 PARENT_POLL_S = 0.2
+#: Environment of a local Ray (no ``RAY_ADDRESS``): how long [s] its processes try to reach a vanished GCS before
+#: they give up (Ray's default is a minute). A local GCS goes only with its driver, so after a ``kill -9`` of the
+#: extraction its raylet and agents end within seconds rather than a minute later. Ray reads it when it is first
+#: imported (its agents inherit it; ``ray.init``'s ``_system_config`` does not reach them); a value already in the
+#: environment wins.
+LOCAL_RAY_ENV = {"RAY_gcs_rpc_server_reconnect_timeout_s": "5"}
 
 
 def watch_parent(interval: float = PARENT_POLL_S) -> None:
@@ -80,7 +86,14 @@ def _pool_results(
 
 
 def import_ray() -> ModuleType:
-    """The ``ray`` module, or a :class:`MissingDependencyError` saying how to install it."""
+    """The ``ray`` module, or a :class:`MissingDependencyError` saying how to install it.
+
+    For a local Ray (no ``RAY_ADDRESS``) it first sets :data:`LOCAL_RAY_ENV` in this process's environment where
+    unset, so that the Ray started here does not outlive a killed extraction by a minute.
+    """
+    if not os.environ.get("RAY_ADDRESS"):
+        for key, value in LOCAL_RAY_ENV.items():
+            os.environ.setdefault(key, value)
     try:
         import ray
     except ImportError:
