@@ -1,4 +1,5 @@
-"""The one plausibility check of every loader: the physical limits of speeds, gaps, accelerations and time steps.
+"""The one plausibility check of every loader: the physical limits of speeds, gaps, accelerations, time steps and
+vehicle lengths.
 
 A loader reads a file, turns its columns into SI units and builds events; before it returns them it passes what
 it stores through :func:`check_plausible` (or :func:`check_events`, which checks every array of the events).
@@ -202,11 +203,14 @@ def acceleration_spikes(path: str | Path, acceleration: np.ndarray, *, what: str
 
 
 def check_events(path: str | Path, events: Iterable[Event]) -> None:
-    """:func:`check_plausible` on everything ``events`` store: gaps, speeds, accelerations and periods.
+    """:func:`check_plausible` on everything ``events`` store: gaps, speeds, accelerations and periods; and
+    :func:`check_event_fields` (start times and vehicle lengths).
 
     Raises:
         DataError: naming the file, the first event holding an implausible value, the quantity and the limit.
     """
+    events = list(events)
+    check_event_fields(path, events)
     for event in events:
         check_plausible(
             path,
@@ -222,7 +226,8 @@ def check_event_fields(path: str | Path, events: Iterable[Event]) -> None:
     """Refuse events whose scalars no recording gives: a non-finite start time ``t0``, or a vehicle length
     (``follower_length``, ``leader_length``) that is neither NaN (unknown) nor in :data:`LENGTH_RANGE`.
 
-    The event store runs it on write and on read, so a crafted store cannot carry what no loader would store.
+    Part of :func:`check_events` (every loader's check, and the event store's on read); the event store's writer
+    runs it too, so no store holds what its reader refuses.
 
     Raises:
         DataError: naming the file, the event, the field and its value.

@@ -182,7 +182,6 @@ def _read_file(path: Path) -> list[Event]:
         raise DataError(f"cannot read the event store ({type(error).__name__}: {error})", path) from None
     _refuse_duplicates(path, [e.event_id for e in events])
     check_events(path, events)
-    check_event_fields(path, events)
     return events
 
 
