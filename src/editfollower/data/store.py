@@ -135,8 +135,11 @@ def read_events(path: str | Path) -> list[Event]:
     """Read every event of the store ``path``: one Parquet file, or a finished parts directory (parts in order).
 
     Raises:
-        DataError: the file is missing, truncated or not Parquet; a parts directory is not finished.
-        SchemaError: the file is not an editfollower event store, or of another schema version.
+        DataError: the file is missing, truncated or not Parquet; it holds a null, a repeated event id, an
+            implausible value (:func:`~editfollower.data.plausibility.check_events`) or a malformed metadata stamp;
+            a parts directory is not finished, or its manifest is malformed or names parts outside it.
+        SchemaError: the file is not an editfollower event store, of another schema version, or a column is of
+            another type.
     """
     path = Path(path)
     if not path.is_dir():
@@ -309,17 +312,17 @@ def _check_manifest(path: Path, manifest: dict[str, Any]) -> None:
     """Refuse a manifest not of the form :func:`write_manifest` writes: ``complete`` a bool, ``metadata`` an object,
     ``parts`` a list of distinct part file names, each a file directly in the manifest's folder."""
     if not isinstance(manifest.get("complete"), bool):
-        raise DataError(f"the manifest's 'complete' is {manifest.get('complete')!r}, not true or false", path)
+        raise DataError(f"the manifest's 'complete' is {manifest.get('complete')!r:.80}, not true or false", path)
     if not isinstance(manifest.get("metadata"), dict):
         raise DataError("the manifest's 'metadata' is not a JSON object", path)
     parts = manifest.get("parts")
     if not isinstance(parts, list):
-        raise DataError(f"the manifest's 'parts' is {parts!r}, not a list of part file names", path)
+        raise DataError(f"the manifest's 'parts' is {parts!r:.80}, not a list of part file names", path)
     folder = path.parent.resolve()
     for name in parts:
         # a name is a bare part-*.parquet (no separator, so no '..' or absolute path), and no link leads out
         if not isinstance(name, str) or not _PART.fullmatch(name) or (folder / name).resolve().parent != folder:
-            raise DataError(f"the manifest names {name!r}, not a part file inside {folder}", path)
+            raise DataError(f"the manifest names {name!r:.80}, not a part file inside {folder}", path)
     if len(set(parts)) != len(parts):
         raise DataError("the manifest names a part more than once", path)
 
