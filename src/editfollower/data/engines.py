@@ -6,8 +6,11 @@ driver (:mod:`editfollower.data.extract`) puts them back in unit order.
 
 from __future__ import annotations
 
+import atexit
 import logging
 import os
+import threading
+import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -20,6 +23,31 @@ from editfollower.data.common import Criteria
 from editfollower.data.units import INTERNAL_ERROR, Skipped, UnitResult, UnitTask, run_unit
 
 ENGINES = ("pool", "ray")
+#: How often [s] a pool worker looks whether its parent is still alive.
+PARENT_POLL_S = 0.2
+#: Environment of a local Ray (no ``RAY_ADDRESS``): how long [s] its processes try to reach a vanished GCS before
+#: they give up (Ray's default is a minute). A local GCS goes only with its driver, so after a ``kill -9`` of the
+#: extraction its raylet and agents end within seconds rather than a minute later. Ray reads it when it is first
+#: imported (its agents inherit it; ``ray.init``'s ``_system_config`` does not reach them); a value already in the
+#: environment wins.
+LOCAL_RAY_ENV = {"RAY_gcs_rpc_server_reconnect_timeout_s": "5"}
+
+
+def watch_parent(interval: float = PARENT_POLL_S) -> None:
+    """End this process as soon as its parent is gone (a pool worker's initializer).
+
+    A ``kill -9`` of the extraction runs no clean-up, so its workers would otherwise run their units to the end
+    and then wait on a queue nobody reads. A daemon thread polls ``os.getppid()`` every ``interval`` seconds: a
+    change means the parent died (the orphan was adopted by init or a subreaper) and the worker exits at once.
+    """
+    parent = os.getppid()
+
+    def poll() -> None:
+        while os.getppid() == parent:
+            time.sleep(interval)
+        os._exit(1)  # no clean-up to run: the parent that would read the results is gone
+
+    threading.Thread(target=poll, name="editfollower-parent-watch", daemon=True).start()
 
 
 def unit_results(
@@ -43,7 +71,7 @@ def unit_results(
 def _pool_results(
     tasks: Sequence[UnitTask], criteria: Criteria, options: dict[str, Any], workers: int
 ) -> Iterator[UnitResult]:
-    pool = ProcessPoolExecutor(max_workers=workers)
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=watch_parent)
     try:
         # no list of the futures is kept: a unit's events are freed once consumed (parts stream to disk)
         for future in as_completed([pool.submit(run_unit, task, criteria, options) for task in tasks]):
@@ -58,7 +86,14 @@ def _pool_results(
 
 
 def import_ray() -> ModuleType:
-    """The ``ray`` module, or a :class:`MissingDependencyError` saying how to install it."""
+    """The ``ray`` module, or a :class:`MissingDependencyError` saying how to install it.
+
+    For a local Ray (no ``RAY_ADDRESS``) it first sets :data:`LOCAL_RAY_ENV` in this process's environment where
+    unset, so that the Ray started here does not outlive a killed extraction by a minute.
+    """
+    if not os.environ.get("RAY_ADDRESS"):
+        for key, value in LOCAL_RAY_ENV.items():
+            os.environ.setdefault(key, value)
     try:
         import ray
     except ImportError:
@@ -80,6 +115,7 @@ def _ray_results(
     if started:
         local = {} if os.environ.get("RAY_ADDRESS") else {"num_cpus": workers}
         ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR, **local)
+        atexit.register(ray.shutdown)  # an exit through an error or a signal handler still stops the local Ray
     remote = ray.remote(num_cpus=1)(run_unit)
     criteria_ref, options_ref = ray.put(criteria), ray.put(options)
     limit = max(4, 2 * int(ray.cluster_resources().get("CPU", 1)))

@@ -1,4 +1,5 @@
-"""The one plausibility check of every loader: the physical limits of speeds, gaps, accelerations and time steps.
+"""The one plausibility check of every loader: the physical limits of speeds, gaps, accelerations, time steps and
+vehicle lengths.
 
 A loader reads a file, turns its columns into SI units and builds events; before it returns them it passes what
 it stores through :func:`check_plausible` (or :func:`check_events`, which checks every array of the events).
@@ -41,6 +42,7 @@ gaps are checked on what the loader stores.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -81,6 +83,9 @@ DT_RANGE = (1e-3, 1.0)  # [s]
 #: recording about 17 min, an NGSIM period 15 min, an OpenACC or FHWA run well under an hour); a time column that
 #: jumps beyond a day is corrupt, and a loader never lets such a span size what it computes.
 MAX_DURATION_S = 86_400.0  # [s]
+#: Vehicle length range [m] of what a store holds (NaN: unknown). Above 0, and at most twice the 25 m road train
+#: the gap range allows for: a longer "vehicle" is a value in another unit or a damaged one.
+LENGTH_RANGE = (0.0, 50.0)  # [m]
 
 
 def check_plausible(
@@ -210,11 +215,14 @@ def acceleration_spikes(path: str | Path, acceleration: np.ndarray, *, what: str
 
 
 def check_events(path: str | Path, events: Iterable[Event]) -> None:
-    """:func:`check_plausible` on everything ``events`` store: gaps, speeds, accelerations and periods.
+    """:func:`check_plausible` on everything ``events`` store: gaps, speeds, accelerations and periods; and
+    :func:`check_event_fields` (start times and vehicle lengths).
 
     Raises:
         DataError: naming the file, the first event holding an implausible value, the quantity and the limit.
     """
+    events = list(events)
+    check_event_fields(path, events)
     for event in events:
         check_plausible(
             path,
@@ -224,6 +232,30 @@ def check_events(path: str | Path, events: Iterable[Event]) -> None:
             dt=event.dt,
             what=f"event {event.event_id}",
         )
+
+
+def check_event_fields(path: str | Path, events: Iterable[Event]) -> None:
+    """Refuse events whose scalars no recording gives: a non-finite start time ``t0``, or a vehicle length
+    (``follower_length``, ``leader_length``) that is neither NaN (unknown) nor in :data:`LENGTH_RANGE`.
+
+    Part of :func:`check_events` (every loader's check, and the event store's on read); the event store's writer
+    runs it too, so no store holds what its reader refuses.
+
+    Raises:
+        DataError: naming the file, the event, the field and its value.
+    """
+    low, high = LENGTH_RANGE
+    for event in events:
+        if not math.isfinite(event.t0):
+            raise DataError(f"event {event.event_id} has start time t0 = {event.t0!r}: not a finite number of s", path)
+        for name in ("follower_length", "leader_length"):
+            value = getattr(event, name)
+            if not math.isnan(value) and not low < value <= high:
+                raise DataError(
+                    f"event {event.event_id} has {name} {value:.6g} m, outside the plausible ({low:g}, {high:g}] m "
+                    "(NaN for unknown)",
+                    path,
+                )
 
 
 def _check_speed(path: str | Path, speed: np.ndarray | float, low: float, label: str, unit: str, reason: str) -> None:
