@@ -365,5 +365,6 @@ def test_train_on_a_store_of_one_sample_events_says_so_cleanly(tmp_path):
     bench = tmp_path / "bench"
     run = cli("benchmark", str(path), "--out", str(bench), "--seeds", "1", "--models", "lstm", "--epochs", "1")
     assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
-    assert "error: no event is long enough for a window of 4 s history" in run.stderr
+    assert run.stderr.startswith("error: ") and run.stderr.count("\n") == 1
+    assert "no event is long enough for a window of 4 s history" in run.stderr
     assert not list(bench.rglob("model.pt"))
