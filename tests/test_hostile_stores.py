@@ -321,6 +321,41 @@ def test_kill_9_of_a_two_worker_extraction_leaves_no_worker(tmp_path):
         process.wait(timeout=10)
 
 
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_kill_9_of_a_ray_extraction_leaves_no_ray_process(tmp_path):
+    pytest.importorskip("ray")
+    from editfollower.data.reaper import descendants
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src"), "OMP_NUM_THREADS": "1"}
+    env.pop("RAY_ADDRESS", None)  # a local Ray, started by the extraction
+    command = [sys.executable, "-m", "editfollower.cli", "extract", "fhwa", "bundled", "-o", str(tmp_path / "p")]
+    process = subprocess.Popen(
+        [*command, "--parts", "--engine", "ray", "--workers", "1", "-q"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    started: dict[int, int] = {}
+    try:
+        deadline = time.monotonic() + 90
+        # the GCS, the raylet, its agents and a worker: a Ray that is up, not one still starting
+        while len(started) < 5 and process.poll() is None and time.monotonic() < deadline:
+            started.update({pid: t for pid, t in descendants(process.pid).items() if _alive(pid)})
+            time.sleep(0.1)
+        assert len(started) >= 5 and process.poll() is None, f"no local Ray was seen: {started}"
+        os.kill(process.pid, signal.SIGKILL)
+        process.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while any(_alive(pid) for pid in started) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [pid for pid in started if _alive(pid)], "a Ray process outlived the killed extraction"
+    finally:
+        for pid in [process.pid, *started]:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        process.wait(timeout=10)
+
+
 # ---------------------------------------------------------------------------------------------------- follower
 
 

@@ -9,12 +9,15 @@ from __future__ import annotations
 import atexit
 import logging
 import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from itertools import islice
+from pathlib import Path
 from types import ModuleType
 from typing import Any
 
@@ -85,6 +88,20 @@ def _pool_results(
         pool.shutdown(wait=True, cancel_futures=True)  # a strict stop or an error: drop the units not started
 
 
+def start_reaper() -> subprocess.Popen:
+    """Start the watchdog of :mod:`editfollower.data.reaper` for this process: when this process is gone, even by
+    ``kill -9``, the processes it started (a local Ray's GCS, raylet, agents and workers) are ended within about a
+    second instead of the minute some of Ray's agents wait for their GCS."""
+    script = Path(__file__).with_name("reaper.py")
+    return subprocess.Popen(
+        [sys.executable, str(script), str(os.getpid())],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # not in this process's group: a kill of the group leaves the watchdog to act
+    )
+
+
 def import_ray() -> ModuleType:
     """The ``ray`` module, or a :class:`MissingDependencyError` saying how to install it.
 
@@ -114,6 +131,8 @@ def _ray_results(
     started = not ray.is_initialized()
     if started:
         local = {} if os.environ.get("RAY_ADDRESS") else {"num_cpus": workers}
+        if local:  # first: a kill -9 (even during ray.init) runs no atexit, and the watchdog ends the local Ray then
+            start_reaper()
         ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR, **local)
         atexit.register(ray.shutdown)  # an exit through an error or a signal handler still stops the local Ray
     remote = ray.remote(num_cpus=1)(run_unit)
