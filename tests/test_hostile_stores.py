@@ -402,4 +402,4 @@ def test_train_on_a_store_of_one_sample_events_says_so_cleanly(tmp_path):
     assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-2000:]
     assert run.stderr.startswith("error: ") and run.stderr.count("\n") == 1
     assert "no event is long enough for a window of 4 s history" in run.stderr
-    assert not list(bench.rglob("model.pt"))
+    assert not bench.exists()  # nothing of a run that never started: no run.json, no empty folders

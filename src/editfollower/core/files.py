@@ -131,6 +131,14 @@ def output_lock(folder: str | Path, *, name: str = LOCK_NAME, shared: bool = Fal
                 made.rmdir()  # only while empty
 
 
+def remove_empty_folders(folder: str | Path, top: str | Path) -> None:
+    """Remove ``folder`` and its parents below ``top`` while they are empty (what a refused run left behind)."""
+    folder, top = Path(folder), Path(top)
+    while folder != top and top in folder.parents and folder.is_dir() and not any(folder.iterdir()):
+        folder.rmdir()
+        folder = folder.parent
+
+
 def _lock(path: Path, folder: Path, shared: bool) -> int:
     """An open descriptor of ``path`` holding the flock; the file it holds is the one at ``path`` now."""
     while True:

@@ -20,15 +20,8 @@ Run directory layout (everything needed to rebuild the tables stays in it)::
 Choices:
 - Seeds: run k uses ``split_seed = k`` and also ``seed = k`` for the weights, shuffling and psi requests, so the
   spread over seeds covers both the split and the initialisation (docs/design.md, "Small data").
-- Budget: ``budget_minutes`` is the wall time of this invocation. Before each run, :data:`BUDGET_FRACTION` of
-  the time left is shared over the runs still to do by water-filling on what each needs for all its epochs
-  (epochs x cost per epoch; the priors of :data:`EPOCH_SECONDS`, replaced by the epoch times measured in this
-  directory as runs finish): every run gets what it needs up to a common cap, chosen so that the shares add up
-  to the budget. Cheap runs (IDM, the LSTMs) thus train fully, and only the most expensive (the Transformers)
-  are cut when the budget is short; a proportional share would cut IDM, the anchor every model is compared
-  with, as hard as the rest. The run's share, less one epoch (training checks its budget before each epoch, so
-  it overshoots by up to one), is its TrainConfig ``budget_minutes``; what early stopping leaves over goes to
-  the runs after it. The rest of the budget covers window preparation and evaluation.
+- Budget: ``budget_minutes`` is the wall time of this invocation, shared before each run over the runs still
+  to do (:mod:`~editfollower.experiments.plan`, "Budget"); the run's share is its TrainConfig ``budget_minutes``.
 - Resumable: a run whose ``model.pt`` and ``evaluation.json`` exist is skipped; a run with ``train_result.json``
   is only evaluated; a run killed mid-training resumes from ``last.pt`` with the configuration saved in its
   ``run.json`` (so changing settings between invocations changes only runs not yet started). A directory that
@@ -60,6 +53,7 @@ from editfollower import __version__
 from editfollower.config import RunConfig, TrainConfig, load_run_config
 from editfollower.core.discourtesy import METRICS
 from editfollower.core.errors import DataError, EditFollowerError
+from editfollower.core.files import remove_empty_folders
 from editfollower.core.types import Event
 from editfollower.experiments.claims import CLAIM_FILE, claim_run, release_run
 from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
@@ -585,14 +579,21 @@ def _run_one(
             return 0, 0, 1, ""
         if resolved.overridden and not (run_dir / "run.json").is_file():
             say(f"explicit settings over its preset {resolved.preset.name}: {', '.join(resolved.overridden)}")
+        new_run = not (run_dir / "run.json").is_file()
         run = _run_settings(spec, run_dir, resolved, share)
         if spec in pending:
             pending.remove(spec)
         if not (run_dir / "train_result.json").is_file():
             _wait_for_baseline(run.train, say)
-        training, fresh = _training(run_dir, run, events, progress, say)
+        try:
+            training, fresh = _training(run_dir, run, events, progress, say)
+        except EditFollowerError:
+            if new_run and {p.name for p in run_dir.iterdir()} <= {"run.json", CLAIM_FILE}:
+                (run_dir / "run.json").unlink()  # refused before its first epoch: no trace of a run that never was
+            raise
         evaluation = _evaluate(run_dir, events, training)
     finally:
         if token is not None:
             release_run(run_dir, token)
+        remove_empty_folders(run_dir, out)
     return int(fresh), 1, 0, _summary_line(training, evaluation)

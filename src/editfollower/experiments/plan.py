@@ -1,5 +1,16 @@
 """The benchmark's plan: its runs (:class:`RunSpec`: the run ids and labels, defined once), their order, their
-shares over processes and their time budgets (see :mod:`editfollower.experiments.benchmark`, "Budget")."""
+shares over processes and their time budgets (below).
+
+Budget: before each run, :data:`BUDGET_FRACTION` of the time left is shared over the runs still to do by
+water-filling on what each needs for all its epochs (epochs x cost per epoch; the priors of :data:`EPOCH_SECONDS`,
+replaced by the epoch times measured in the benchmark's directory as runs finish): every run gets what it needs up
+to a common cap, chosen so that the shares add up to the budget. Cheap runs (IDM, the LSTMs) thus train fully,
+and only the most expensive (the Transformers) are cut when the budget is short; a proportional share would cut
+IDM, the anchor every model is compared with, as hard as the rest. The run's share, less one epoch (training
+checks its budget before each epoch, so it overshoots by up to one), is its TrainConfig ``budget_minutes``; what
+early stopping leaves over goes to the runs after it. The rest of the budget covers window preparation and
+evaluation.
+"""
 
 from __future__ import annotations
 
