@@ -301,3 +301,11 @@ def test_benchmark_knob_only_needs_a_warm_start(tmp_path, capsys):
     assert main(["benchmark", "bundled", "--out", str(out), "--models", "lstm", "--knob-only", "-q"]) == 2
     assert "--knob-only trains the psi weights of a warm start: give --warm-start too" in capsys.readouterr().err
     assert not out.exists()  # refused before anything is written
+
+
+@pytest.mark.parametrize("verb", [["simulate", "default", "--out", "o"], ["sumo", "default", "--out", "o"], ["serve"]])
+def test_the_closed_loop_verbs_run_on_one_torch_thread_unless_told(verb):
+    from editfollower.cli import build_parser
+
+    assert build_parser().parse_args(verb).threads == 1
+    assert build_parser().parse_args([*verb, "--threads", "3"]).threads == 3

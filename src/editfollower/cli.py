@@ -69,6 +69,12 @@ def _add_run_flags(p: argparse.ArgumentParser, single: bool) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
+def _add_closed_loop_threads(p: argparse.ArgumentParser) -> None:
+    """``--threads`` of the verbs that drive the controller step by step (simulate, sumo, serve): one by default,
+    since a step's tensors are small and torch's threads then only contend with the machine's other work."""
+    p.add_argument("--threads", type=WORKERS, default=1, help="torch CPU threads [1]")
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse's parser with its errors in the package's form: one line, ``error: <verb>: <problem>``, status 2
     (argparse prints its usage first; the verb's ``--help`` has it)."""
@@ -192,6 +198,7 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p.add_argument("--no-safety", action="store_true", help="switch the safety filter off (for studies only)")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_closed_loop_threads(p)
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("sumo", help="SUMO in the loop: Follower-driven vehicles vs SUMO's IDM and ACC ([sumo] extra)")
@@ -206,6 +213,7 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p.add_argument("--seed", type=SEED, default=0, help="SUMO seed (0)")
     p.add_argument("--no-safety", action="store_true", help="switch the Follower's safety filter off")
     p.add_argument("--out", required=True, help="output directory")
+    _add_closed_loop_threads(p)
     p.set_defaults(func=cmd_sumo)
 
     p = sub.add_parser("serve", help="the interactive ACC tuning page, local only ([web] extra)")
@@ -218,6 +226,7 @@ def _add_closed_loop_verbs(sub: Any) -> None:
     p.add_argument("--port", type=number(int, 1, 65535), default=8050, help="port (8050)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1: this machine only)")
     p.add_argument("--events", help="an event store (.parquet) or 'bundled': its events become scenarios")
+    _add_closed_loop_threads(p)
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("export", help="the one-step policy as ONNX, state in and out ([export] extra)")

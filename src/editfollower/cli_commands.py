@@ -250,6 +250,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from editfollower.control.sim.simulate_output import format_summary, simulate_command
     from editfollower.models.checkpoint import load_checkpoint
 
+    _set_threads(args.threads)
     check_fleet(len(_factors(args.psi, "--psi")) if args.psi else 3, args.platoon)  # before any work
     out = check_output(args.out, "dir")
     with output_lock(out):
@@ -274,6 +275,7 @@ def cmd_sumo(args: argparse.Namespace) -> int:
     """The checkpoint's Follower drives vehicles in SUMO; compared with SUMO's IDM and ACC on the same scenario."""
     from editfollower.control.sim.sumo import format_summary, run_sumo
 
+    _set_threads(args.threads)
     factors = _factors(args.psi) if args.psi else None
     out = check_output(args.out, "dir")
     with output_lock(out):
@@ -297,6 +299,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """The interactive ACC tuning page on this machine ([web] extra)."""
     from editfollower.control.web import serve
 
+    _set_threads(args.threads)
     if not _is_loopback(args.host):
         warning = f"--host {args.host} is not a loopback address: anyone who can reach this machine on port"
         print(f"warning: {warning} {args.port} can use the page, which has no authentication", file=sys.stderr)
