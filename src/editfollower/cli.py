@@ -40,6 +40,7 @@ COUNT = number(int, 1)  # vehicles, platoon sizes: at least one
 SEEDS = number(int, 1, 1000)  # split seeds trained
 WORKERS = number(int, 1, 1024)
 MINUTES = number(float, above=0.0, high=MAX_BUDGET_MINUTES)
+STRIDE = number(float, above=0.0)  # [s] between two evaluation windows
 
 CHECKPOINT_HELP = "a trained checkpoint (model.pt), or a shipped model's name: default (the headway ACC knob)"
 
@@ -67,6 +68,23 @@ def _add_run_flags(p: argparse.ArgumentParser, single: bool) -> None:
         )
     p.add_argument("--threads", type=WORKERS, help="torch CPU threads [torch's default]")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+
+
+def _add_window_flags(p: argparse.ArgumentParser) -> None:
+    """Which windows of each test event are scored (read by :class:`~editfollower.experiments.evaluate.WindowProtocol`,
+    which refuses a bad value; no torch here)."""
+    p.add_argument(
+        "--windows",
+        default="first",
+        metavar="first|all",
+        help="score each event's first window (first: the paper's protocol, the default) or every window that fits",
+    )
+    p.add_argument(
+        "--window-stride-s",
+        type=STRIDE,
+        metavar="S",
+        help="with --windows all: seconds between two window starts (default: one window length, no overlap)",
+    )
 
 
 class _Parser(argparse.ArgumentParser):
@@ -256,6 +274,7 @@ def _add_model_verbs(sub: Any) -> None:
     p.add_argument("events", help="event store (.parquet) or 'bundled' (FHWA)")
     p.add_argument("--split", default="test", help="test, val, train or all (test); the checkpoint's split seed")
     p.add_argument("--json", help="also write every figure as JSON here")
+    _add_window_flags(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("benchmark", help="the paper's tables: every model over K split seeds")
@@ -289,6 +308,7 @@ def _add_model_verbs(sub: Any) -> None:
         help="train only share I (0-based) of N shares of the runs, balanced by expected training time, so N"
         " processes can share --out",
     )
+    _add_window_flags(p)
     _add_run_flags(p, single=False)
     p.set_defaults(func=cmd_benchmark)
 

@@ -458,17 +458,26 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     if args.split not in EVAL_SPLITS:
         raise EditFollowerError(f"unknown split {args.split!r}; splits: {', '.join(EVAL_SPLITS)}")
+    protocol = _window_protocol(args)
     if args.json:
         check_output(args.json)
         check_outputs_apart([args.json], [args.checkpoint, args.events])
     checkpoint = load_checkpoint(args.checkpoint)  # before reading the events: a bad checkpoint fails fast
     events = _read_store(args.events)
-    result = evaluate_checkpoint(checkpoint, events, split=args.split)
+    result = evaluate_checkpoint(checkpoint, events, split=args.split, protocol=protocol)
     print(format_evaluation(result))
     if args.json:
         write_json(args.json, result)
         print(f"\njson: {args.json}")
     return 0
+
+
+def _window_protocol(args: argparse.Namespace) -> Any:
+    """The :class:`~editfollower.experiments.evaluate.WindowProtocol` of ``--windows`` and ``--window-stride-s``
+    (one EditFollowerError naming the flag for a bad value)."""
+    from editfollower.experiments.evaluate import WindowProtocol
+
+    return WindowProtocol(args.windows, args.window_stride_s)
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
@@ -501,6 +510,7 @@ def cmd_benchmark(args: argparse.Namespace) -> int:
     if settings.get("train", {}).get("knob_only") and not args.warm_start_runs:
         raise EditFollowerError("--knob-only trains the psi weights of a warm start: give --warm-start too")
     _set_threads(args.threads)
+    args.protocol = _window_protocol(args)
     shard = _shard(args.shard) if args.shard else None
     check_outputs_apart([out], [args.events])
     with _benchmark_lock(out, shard):
@@ -545,6 +555,7 @@ def _benchmark(
         shard=shard,
         warm_start=args.warm_start_runs,
         presets=args.presets,
+        protocol=args.protocol,
     )
 
 

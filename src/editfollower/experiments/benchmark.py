@@ -56,7 +56,7 @@ from editfollower.core.errors import DataError, EditFollowerError
 from editfollower.core.files import remove_empty_folders
 from editfollower.core.types import Event
 from editfollower.experiments.claims import CLAIM_FILE, claim_run, release_run
-from editfollower.experiments.evaluate import evaluate_checkpoint, flatten_evaluation
+from editfollower.experiments.evaluate import WindowProtocol, check_protocol, evaluate_checkpoint, flatten_evaluation
 from editfollower.experiments.jsonfiles import read_json, write_json
 from editfollower.experiments.plan import (
     BUDGET_FRACTION,
@@ -213,12 +213,8 @@ def _record(evaluation: dict[str, Any], run_id: str, log: list[dict[str, float]]
     epoch whose validation sweep met the aims and the training time through it [s] (None where none did)."""
     record = {"run_id": run_id, "seed": evaluation["split_seed"], **flatten_evaluation(evaluation)}
     training = evaluation.get("training", {})
-    record.update(
-        {
-            f"train_{k}": training.get(k)
-            for k in ("epochs_run", "best_epoch", "seconds", "budget_minutes", "stop_reason")
-        }
-    )
+    keys = ("epochs_run", "best_epoch", "seconds", "budget_minutes", "stop_reason")
+    record.update({f"train_{k}": training.get(k) for k in keys})
     reached = aims_reached(log) if record.get("conditioned") else None
     record["train_aims_epoch"] = reached[0] if reached else None
     record["train_aims_seconds"] = reached[1] if reached else None
@@ -285,9 +281,11 @@ def _finished(run_dir: Path) -> bool:
     return (run_dir / "model.pt").is_file() and (run_dir / "evaluation.json").is_file()
 
 
-def _check_finished(run_dir: Path, spec: RunSpec, fingerprint: str, resolved: Resolved) -> str:
+def _check_finished(
+    run_dir: Path, spec: RunSpec, fingerprint: str, resolved: Resolved, protocol: WindowProtocol | None
+) -> str:
     """The log line of a run finished before (``resolved``: what this invocation would train it with); refuses
-    one evaluated on other data."""
+    one evaluated on other data or on other windows than ``protocol``."""
     base_config, model = resolved.run.train, resolved.run.model
     warm_start = base_config.warm_start is not None
     evaluation = _read_json(run_dir / "evaluation.json")
@@ -295,6 +293,7 @@ def _check_finished(run_dir: Path, spec: RunSpec, fingerprint: str, resolved: Re
         raise EditFollowerError(
             f"{run_dir}: evaluated on other data than these events; use another --out for this data"
         )
+    check_protocol(evaluation, protocol, run_dir)  # one table, one protocol
     saved = evaluation.get("train_config", {})
     differs = [_differences(saved, base_config.to_dict(), spec.conditioned)]
     if spec.conditioned and (saved.get("warm_start") is not None) != warm_start:
@@ -390,14 +389,8 @@ def _training(
     budget = "" if config.budget_minutes is None else f", budget {config.budget_minutes:.2f} min"
     say(f"{'resuming' if started else 'training'}{budget}")
     result = train(run, events, run_dir, resume=True, overwrite=True, progress=progress)
-    training = {
-        "epochs_run": result.epochs_run,
-        "best_epoch": result.best_epoch,
-        "best_val": result.best_val,
-        "seconds": result.seconds,
-        "budget_minutes": config.budget_minutes,
-        "stop_reason": getattr(result, "stop_reason", ""),
-    }
+    training = {k: getattr(result, k) for k in ("epochs_run", "best_epoch", "best_val", "seconds")}
+    training.update(budget_minutes=config.budget_minutes, stop_reason=getattr(result, "stop_reason", ""))
     write_json(result_path, training)
     return training, True
 
@@ -414,11 +407,13 @@ def _wait_for_baseline(config: TrainConfig, say: Callable[[str], None]) -> None:
         time.sleep(WAIT_POLL_S)
 
 
-def _evaluate(run_dir: Path, events: Sequence[Event], training: dict[str, Any]) -> dict[str, Any]:
-    """Evaluate the run's ``model.pt`` on its test split and write ``evaluation.json`` (with the training
-    figures and the evaluation's time [s])."""
+def _evaluate(
+    run_dir: Path, events: Sequence[Event], training: dict[str, Any], protocol: WindowProtocol | None
+) -> dict[str, Any]:
+    """Evaluate the run's ``model.pt`` on the ``protocol`` windows of its test split and write ``evaluation.json``
+    (with the training figures and the evaluation's time [s])."""
     start = time.perf_counter()
-    evaluation = evaluate_checkpoint(run_dir / "model.pt", events, split="test")
+    evaluation = evaluate_checkpoint(run_dir / "model.pt", events, split="test", protocol=protocol)
     evaluation["training"] = training
     evaluation["eval_seconds"] = time.perf_counter() - start
     write_json(run_dir / "evaluation.json", evaluation)
@@ -461,6 +456,7 @@ def run_benchmark(
     first_seed: int = 0,
     warm_start: bool = False,
     presets: bool = True,
+    protocol: WindowProtocol | None = None,
 ) -> BenchmarkResult:
     """Train and evaluate every run of :func:`plan_runs` into ``out`` and write the tables.
 
@@ -485,6 +481,8 @@ def run_benchmark(
         warm_start: each Edit_ run starts from its same-seed baseline (see the module docstring); a run started
             by an earlier invocation keeps the start its ``run.json`` says.
         presets: the cells' presets (``configs/benchmark``) apply; False: every run trains with the settings.
+        protocol: which windows of each test event are scored (None: the first, the paper's protocol); a run
+            evaluated before under another protocol is refused.
 
     Returns:
         The records of every run of the plan done so far (by any shard), the files written, and the counts.
@@ -518,7 +516,9 @@ def run_benchmark(
         if spec not in mine:
             continue
         prefix = f"[{i:{len(str(len(runs)))}d}/{len(runs)}] seed {spec.seed} {spec.label}"
-        done = _run_one(spec, out, events, fingerprint, resolve_one(spec), share, pending, progress, prefix, log)
+        done = _run_one(
+            spec, out, events, fingerprint, resolve_one(spec), share, pending, progress, prefix, log, protocol
+        )
         trained, evaluated, skipped = trained + done[0], evaluated + done[1], skipped + done[2]
         if done[3]:
             log(f"{prefix}: {done[3]} [{(time.perf_counter() - start) / 60:.1f} min]")
@@ -565,9 +565,10 @@ def _run_one(
     progress: bool,
     prefix: str,
     log: Callable[[str], None],
+    protocol: WindowProtocol | None,
 ) -> tuple[int, int, int, str]:
-    """Train (unless done) and evaluate one run of the plan, holding its claim; (trained, evaluated, skipped,
-    its summary line or "")."""
+    """Train (unless done) and evaluate (on the ``protocol`` windows) one run of the plan, holding its claim;
+    (trained, evaluated, skipped, its summary line or "")."""
     run_dir = out / "runs" / spec.run_id
     say = lambda line: log(f"{prefix}: {line}")  # noqa: E731
     token = None if _finished(run_dir) else _wait_for_claim(run_dir, say)
@@ -575,7 +576,7 @@ def _run_one(
         if _finished(run_dir):  # before, or by the process that held the claim
             if spec in pending:
                 pending.remove(spec)
-            say(_check_finished(run_dir, spec, fingerprint, resolved))
+            say(_check_finished(run_dir, spec, fingerprint, resolved, protocol))
             return 0, 0, 1, ""
         if resolved.overridden and not (run_dir / "run.json").is_file():
             say(f"explicit settings over its preset {resolved.preset.name}: {', '.join(resolved.overridden)}")
@@ -591,7 +592,7 @@ def _run_one(
             if new_run and {p.name for p in run_dir.iterdir()} <= {"run.json", CLAIM_FILE}:
                 (run_dir / "run.json").unlink()  # refused before its first epoch: no trace of a run that never was
             raise
-        evaluation = _evaluate(run_dir, events, training)
+        evaluation = _evaluate(run_dir, events, training, protocol)
     finally:
         if token is not None:
             release_run(run_dir, token)

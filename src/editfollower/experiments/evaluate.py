@@ -2,7 +2,10 @@
 row and, for ``Edit_`` models, the controllability sweep (docs/design.md, "Metrics", "Leak-free comparison",
 "Controllability").
 
-What is measured, all on closed-loop rollouts of each event's first window (4 s history, 11 s horizon):
+What is measured, all on closed-loop rollouts of each event's first window (4 s history, 11 s horizon; the
+paper's protocol, the default) or of every window of each event (:class:`WindowProtocol`, ``--windows all``: one
+window every ``stride_s`` seconds while a full window fits, so a long event weighs as many windows as it holds;
+the result's ``protocol`` names which):
 
 - ``recorded``: the model asked for each event's recorded psi (an ``Edit_`` model) or no psi (a baseline):
   spacing and speed MSE, courtesy MSE and correlation of the model's own metric (``None`` for a baseline, whose
@@ -38,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +60,72 @@ from editfollower.models.checkpoint import Checkpoint, dataset_fingerprint, load
 from editfollower.training.losses import request_anchor
 
 EVAL_SPLITS: tuple[str, ...] = (*SPLITS, "all")
+#: Which windows of each event are scored: the first only (the paper's protocol) or every one that fits.
+WINDOW_CHOICES: tuple[str, ...] = ("first", "all")
+
+
+@dataclass(frozen=True)
+class WindowProtocol:
+    """Which windows of each event an evaluation scores (the windows' lengths are the checkpoint's).
+
+    Attributes:
+        windows: ``first`` (each event's first history + horizon, the paper's protocol) or ``all`` (every window
+            that fits, starting every ``stride_s``).
+        stride_s: ``all`` only: seconds between two window starts [s]; None = one window length (history +
+            horizon), windows that do not overlap.
+    """
+
+    windows: str = "first"
+    stride_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.windows not in WINDOW_CHOICES:
+            raise EditFollowerError(f"--windows must be one of {', '.join(WINDOW_CHOICES)}, got {self.windows!r}")
+        if self.stride_s is None:
+            return
+        if self.windows == "first":
+            raise EditFollowerError("--window-stride-s applies to --windows all only")
+        if not (isinstance(self.stride_s, (int, float)) and math.isfinite(self.stride_s) and self.stride_s > 0):
+            raise EditFollowerError(f"--window-stride-s must be a positive number of seconds, got {self.stride_s!r}")
+
+    def stride(self, window_s: float) -> float | None:
+        """The stride [s] for :func:`~editfollower.data.windows.make_windows` (None: the first window only)
+        given the window's length ``window_s`` [s] (history + horizon)."""
+        if self.windows == "first":
+            return None
+        return float(self.stride_s) if self.stride_s is not None else float(window_s)
+
+    def describe(self, window_s: float) -> str:
+        """The protocol in words, for captions and reports (``window_s``: history + horizon [s])."""
+        if self.windows == "first":
+            return f"each event's first {window_s:g} s window (the paper's protocol)"
+        return f"every {window_s:g} s window of each event, one every {self.stride(window_s):g} s"
+
+    def to_dict(self, window_s: float) -> dict[str, Any]:
+        """The JSON form of the protocol: ``windows``, ``stride_s`` (None for ``first``) and ``text``."""
+        return {"windows": self.windows, "stride_s": self.stride(window_s), "text": self.describe(window_s)}
+
+
+#: The paper's protocol: each event's first window.
+FIRST_WINDOW = WindowProtocol()
+
+
+def check_protocol(result: dict[str, Any], protocol: WindowProtocol | None, where: str | Path) -> None:
+    """Refuse an evaluation ``result`` (of the run at ``where``) that scored other windows than ``protocol``
+    (None: the first window), so that one table never mixes protocols."""
+    window_s = result["windows"]["history_s"] + result["windows"]["horizon_s"]
+    asked = (protocol or FIRST_WINDOW).describe(window_s)
+    if protocol_text(result) != asked:
+        raise EditFollowerError(f"{where}: evaluated on {protocol_text(result)}, not {asked}; use another --out")
+
+
+def protocol_text(result: dict[str, Any]) -> str:
+    """The protocol of an evaluation result in words; a result from before the option scored the first window."""
+    protocol = result.get("protocol")
+    if protocol:
+        return str(protocol["text"])
+    window_s = result["windows"]["history_s"] + result["windows"]["horizon_s"]
+    return FIRST_WINDOW.describe(window_s)
 
 
 def select_split(events: Sequence[Event], split: str, seed: int) -> list[Event]:
@@ -72,9 +142,12 @@ def _courtesy_pair(behaved_psi: torch.Tensor, recorded: torch.Tensor) -> dict[st
     }
 
 
-def evaluation_windows(checkpoint: Checkpoint, events: Sequence[Event], split: str) -> tuple[list[Event], WindowBatch]:
+def evaluation_windows(
+    checkpoint: Checkpoint, events: Sequence[Event], split: str, protocol: WindowProtocol = FIRST_WINDOW
+) -> tuple[list[Event], WindowBatch]:
     """The events of ``split`` (the checkpoint's split seed) and their evaluation windows: each event's first
-    history + horizon, with the checkpoint's window settings (what every evaluation and sweep runs on)."""
+    history + horizon, or every window of ``protocol``, with the checkpoint's window settings (what every
+    evaluation and sweep runs on)."""
     stored = checkpoint.run_config
     seed = stored.train.split_seed
     chosen = select_split(events, split, seed)
@@ -86,7 +159,7 @@ def evaluation_windows(checkpoint: Checkpoint, events: Sequence[Event], split: s
             hz=stored.windows.hz,
             history_s=stored.windows.history_s,
             horizon_s=stored.windows.horizon_s,
-            stride_s=None,
+            stride_s=protocol.stride(stored.windows.history_s + stored.windows.horizon_s),
             mode=stored.windows.courtesy_mode,
             smooth=stored.windows.smooth,
         )
@@ -149,6 +222,7 @@ def evaluate_checkpoint(
     split: str = "test",
     factors: Sequence[float] = FACTORS,
     batch_size: int = 1024,
+    protocol: WindowProtocol | None = None,
 ) -> dict[str, Any]:
     """Every evaluation figure of one checkpoint on one split of ``events`` (see the module docstring).
 
@@ -159,15 +233,16 @@ def evaluate_checkpoint(
         split: ``test`` (default), ``val``, ``train`` or ``all``.
         factors: psi multipliers of the controllability sweep.
         batch_size: windows per rollout batch.
+        protocol: which windows of each event are scored (None: the first, the paper's protocol).
 
     Returns:
         A JSON-friendly dict (floats may be NaN; :func:`write_json` turns them into ``null``).
     """
     ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
-    run_config = ckpt.run_config
+    run_config, protocol = ckpt.run_config, protocol or FIRST_WINDOW
     split_seed = run_config.train.split_seed
     mode, smooth = run_config.windows.courtesy_mode, run_config.windows.smooth
-    chosen, windows = evaluation_windows(ckpt, events, split)
+    chosen, windows = evaluation_windows(ckpt, events, split, protocol)
     model, config = ckpt.model, ckpt.config
     metric = config.metric if config.conditioned else None
     torch.manual_seed(0)  # nothing should draw at eval time; this makes sure a stray dropout cannot vary
@@ -202,6 +277,7 @@ def evaluate_checkpoint(
         "best_epoch": ckpt.extra.get("best_epoch"),
         "train_config": run_config.train.to_dict(),
         "windows": run_config.windows.to_dict(),
+        "protocol": protocol.to_dict(run_config.windows.history_s + run_config.windows.horizon_s),
         "anchor": anchor if metric else None,
         "split": split,
         "split_seed": split_seed,
@@ -236,6 +312,7 @@ def format_evaluation(result: dict[str, Any]) -> str:
         f"{result['model']}" + (f" ({metric} psi)" if metric else " (baseline)") + f": {result['checkpoint']}",
         f"{result['split']} split (seed {result['split_seed']}): {result['n_events']} events, "
         f"{result['n_windows']} windows",
+        f"windows scored: {protocol_text(result)}",
     ]
     data = result["data"]
     if data["same_data"]:
@@ -296,11 +373,13 @@ def flatten_evaluation(result: dict[str, Any]) -> dict[str, Any]:
     Keys: ``model, name, conditioned, metric``, the figures of :data:`FIGURES` (recorded request),
     ``courtesy_mse_<metric>`` and ``courtesy_correlation_<metric>`` for every metric, ``median_<figure>`` (the
     psi-at-median row), ``history_<figure>`` (psi from the history), ``anchor_<figure>`` (factor 1 of a
-    history-anchored model), ``anchor`` (what the model's requests were factors of) and the controllability
+    history-anchored model), ``anchor`` (what the model's requests were factors of), ``protocol`` (which windows
+    were scored, in words) and the controllability
     figures of :data:`CONTROL_FIGURES` (None where they do not apply).
     """
     record: dict[str, Any] = {k: result[k] for k in ("model", "name", "conditioned", "metric")}
     record["anchor"] = result.get("anchor")
+    record["protocol"] = protocol_text(result)
     record.update({k: result["recorded"].get(k) for k in FIGURES})
     for m, pair in result["courtesy"].items():
         record[f"courtesy_mse_{m}"] = pair["mse"]

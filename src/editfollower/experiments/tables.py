@@ -91,6 +91,7 @@ __all__ = [
     "knob_notes",
     "latex_escape",
     "leak_notes",
+    "protocol_caption",
     "safety_table",
     "text_table_markdown",
     "to_csv",
@@ -145,6 +146,10 @@ EQUAL_REQUEST_COLUMNS: tuple[Column, ...] = tuple(
     for ref, title in (("edit_idm", "Edit_IDM"), ("idm", "IDM"))
     for row, words, _ in REQUEST_ROWS
 )
+
+
+#: What a record without a ``protocol`` scored: it was evaluated before the option, on the first window only.
+LEGACY_PROTOCOL = "each event's first window (the paper's protocol)"
 
 
 # --- the paper's two tables from run records -------------------------------------------------------------------
@@ -217,7 +222,7 @@ def accuracy_table(records: Sequence[Mapping[str, Any]], baseline_references: bo
         f"Accuracy on the test split, mean ± sd over {seeds} grouped split seeds; Edit_ models with the recorded "
         "psi (see the leak-free columns of the second table)"
     )
-    return Table(caption, columns, blocks, notes=leak_notes(records))
+    return Table(with_protocol(caption, records), columns, blocks, notes=leak_notes(records))
 
 
 def safety_table(records: Sequence[Mapping[str, Any]]) -> Table:
@@ -255,7 +260,7 @@ def safety_table(records: Sequence[Mapping[str, Any]]) -> Table:
         f"event's recorded history) and controllability "
         f"(psi x 0.5 ... 1.5), test split, mean ± sd over {_seeds(records)} grouped split seeds"
     )
-    return Table(caption, columns, blocks, notes=knob_notes(records))
+    return Table(with_protocol(caption, records), columns, blocks, notes=knob_notes(records))
 
 
 def _knob_misses(runs: Sequence[Mapping[str, Any]], metric: str) -> list[str]:
@@ -391,7 +396,7 @@ def equal_request_table(records: Sequence[Mapping[str, Any]]) -> Table | None:
         "Spacing MSE at equal requests: each Edit_ model's over Edit_IDM's (same metric, request and split seed) "
         f"and over IDM's, test split, mean ± sd over {_seeds(records)} grouped split seeds; below 1 beats it"
     )
-    return Table(caption, EQUAL_REQUEST_COLUMNS, blocks, notes=notes)
+    return Table(with_protocol(caption, records), EQUAL_REQUEST_COLUMNS, blocks, notes=notes)
 
 
 def _equal_request_notes(label: str, cells: Mapping[str, Cell | None], has_edit_idm: bool) -> list[str]:
@@ -462,7 +467,19 @@ def training_table(records: Sequence[Mapping[str, Any]]) -> Table:
         "whose validation sweep met the knob and comfort aims and the training minutes through it (a warm-started "
         "Edit_ run's minutes are its own, after its baseline's)"
     )
-    return Table(caption, TRAINING_COLUMNS, blocks, notes=notes)
+    return Table(with_protocol(caption, records), TRAINING_COLUMNS, blocks, notes=notes)
+
+
+def protocol_caption(records: Sequence[Mapping[str, Any]]) -> str:
+    """The caption sentence naming which windows of each event the records' figures score (their ``protocol``,
+    :func:`~editfollower.experiments.evaluate.flatten_evaluation`; a record without one scored the first)."""
+    texts = sorted({str(r.get("protocol") or LEGACY_PROTOCOL) for r in records}) or [LEGACY_PROTOCOL]
+    return f"Windows scored: {' and '.join(texts)}."
+
+
+def with_protocol(caption: str, records: Sequence[Mapping[str, Any]]) -> str:
+    """``caption`` ended by :func:`protocol_caption`: every table says which windows its figures score."""
+    return f"{caption.rstrip('.')}. {protocol_caption(records)}"
 
 
 def benchmark_tables(records: Sequence[Mapping[str, Any]]) -> dict[str, Table]:
