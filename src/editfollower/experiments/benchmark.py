@@ -18,6 +18,8 @@ Run directory layout (everything needed to rebuild the tables stays in it)::
     OUT/benchmark.md                           the tables, the settings and the time it took
 
 Choices:
+- Windows: each test event's first window is scored (the paper's protocol) unless ``protocol`` (``--windows all``)
+  asks for every window (:class:`~editfollower.experiments.evaluate.WindowProtocol`); a directory keeps one.
 - Seeds: run k uses ``split_seed = k`` and also ``seed = k`` for the weights, shuffling and psi requests, so the
   spread over seeds covers both the split and the initialisation (docs/design.md, "Small data").
 - Budget: ``budget_minutes`` is the wall time of this invocation, shared before each run over the runs still
@@ -481,8 +483,7 @@ def run_benchmark(
         warm_start: each Edit_ run starts from its same-seed baseline (see the module docstring); a run started
             by an earlier invocation keeps the start its ``run.json`` says.
         presets: the cells' presets (``configs/benchmark``) apply; False: every run trains with the settings.
-        protocol: which windows of each test event are scored (None: the first, the paper's protocol); a run
-            evaluated before under another protocol is refused.
+        protocol: which windows of each test event are scored (None: the first); a run scored otherwise is refused.
 
     Returns:
         The records of every run of the plan done so far (by any shard), the files written, and the counts.
@@ -512,16 +513,12 @@ def run_benchmark(
         f"benchmark: {len(runs)} runs ({len(pending)} to do), {len(events)} events, {seeds} seeds, {budget_text}"
         f" -> {out}"
     )
-    for i, spec in enumerate(runs, 1):
-        if spec not in mine:
-            continue
-        prefix = f"[{i:{len(str(len(runs)))}d}/{len(runs)}] seed {spec.seed} {spec.label}"
-        done = _run_one(
-            spec, out, events, fingerprint, resolve_one(spec), share, pending, progress, prefix, log, protocol
-        )
+    for i, spec in [(i, spec) for i, spec in enumerate(runs, 1) if spec in mine]:
+        tag = f"[{i:{len(str(len(runs)))}d}/{len(runs)}] seed {spec.seed} {spec.label}"
+        done = _run_one(spec, out, events, fingerprint, resolve_one(spec), share, pending, progress, tag, log, protocol)
         trained, evaluated, skipped = trained + done[0], evaluated + done[1], skipped + done[2]
         if done[3]:
-            log(f"{prefix}: {done[3]} [{(time.perf_counter() - start) / 60:.1f} min]")
+            log(f"{tag}: {done[3]} [{(time.perf_counter() - start) / 60:.1f} min]")
 
     return _finish(out, runs, setup, (trained, skipped, evaluated), time.perf_counter() - start, log)
 
