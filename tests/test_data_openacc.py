@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from editfollower.core.errors import DataError
-from editfollower.data import load_events
+from editfollower.data import extract_events, load_events
 from editfollower.data.common import Criteria
-from editfollower.data.openacc import classify, discover, fill_short_gaps, is_data_file, load_unit, read_lengths
+from editfollower.data.openacc import classify, discover, fill_short_gaps, is_data_file, load_unit
+from editfollower.data.openacc_sheets import read_lengths
 
 METADATA = [
     "Date,04,07,2019,,,,,,",
@@ -67,12 +68,13 @@ def write(path: Path, cols: dict[str, np.ndarray], metadata: list[str] = METADAT
 
 def test_three_vehicle_platoon_gives_two_pair_events(tmp_path):
     cols = platoon()
-    events = load_unit(write(tmp_path / "ASta_040719_platoon5.csv", cols), Criteria())
+    (tmp_path / "AstaZero").mkdir()
+    events = load_unit(write(tmp_path / "AstaZero" / "ASta_040719_platoon5.csv", cols), Criteria())
     assert [(e.follower_id, e.leader_id) for e in events] == [("2_Audi_A6", "1_Tesla_Model_3"),
                                                               ("3_BMW_X5", "2_Audi_A6")]  # fmt: skip
     first, second = events
-    assert first.event_id == "openacc/ASta_040719_platoon5/2_Audi_A6-1_Tesla_Model_3/0"
-    assert {e.recording for e in events} == {"ASta_040719_platoon5"}
+    assert first.event_id == "openacc/AstaZero/ASta_040719_platoon5/2_Audi_A6-1_Tesla_Model_3/0"
+    assert {e.recording for e in events} == {"AstaZero/ASta_040719_platoon5"}
     assert first.n_samples == second.n_samples == N_ROWS and first.dt == 0.1 and first.t0 == T0
     np.testing.assert_allclose(first.gap, 21.0)  # IVS1: the gap in front of vehicle 2
     np.testing.assert_allclose(second.gap, 22.0)  # IVS2: the gap in front of vehicle 3
@@ -218,9 +220,10 @@ def test_discover_and_empty_directory(tmp_path):
     write(tmp_path / "platoon2.csv", platoon())
     write(tmp_path / "platoon1.csv", platoon())
     (tmp_path / "notes.txt").write_text("Columns description: ...")
-    assert [p.name for p in discover(tmp_path)] == ["platoon1.csv", "platoon2.csv"]
+    assert [p.name for p in discover(tmp_path)] == ["notes.txt", "platoon1.csv", "platoon2.csv"]
     events = load_events("openacc", tmp_path, progress=False)
-    assert [e.recording for e in events] == ["platoon1", "platoon1", "platoon2", "platoon2"]
+    folder = tmp_path.name
+    assert [e.recording for e in events] == [f"{folder}/platoon{i}" for i in (1, 1, 2, 2)]
 
 
 # --- the release as the JRC publishes it: campaign folders, side files, ZalaZone numbering --------------------
@@ -278,7 +281,7 @@ def release(root: Path) -> Path:
 
 def test_release_folder_extracts_every_pair_with_a_gap_column(tmp_path):
     root = release(tmp_path / "OpenACC")
-    assert [p.relative_to(root).as_posix() for p in discover(root)] == [
+    assert [p.relative_to(root).as_posix() for p in discover(root) if is_data_file(p)] == [
         "AstaZero/ASta_040719_platoon5.csv", "ZalaZone/dynamic_part1.csv", "ZalaZone/handling_part12.csv"]  # fmt: skip
     events = load_events("openacc", root, progress=False)
     pairs = sorted({(e.recording, e.follower_id, e.leader_id) for e in events})
@@ -286,10 +289,13 @@ def test_release_folder_extracts_every_pair_with_a_gap_column(tmp_path):
                   ("7_JAGUAR_I_PACE", "6_MERCEDES_GLE450"), ("8_TESLA_MODELX", "7_JAGUAR_I_PACE"),
                   ("9_TESLA_MODELS", "8_TESLA_MODELX")]  # fmt: skip
     assert pairs == sorted(
-        [("ASta_040719_platoon5", "2_Audi_A6", "1_Tesla_Model_3"), ("ASta_040719_platoon5", "3_BMW_X5", "2_Audi_A6")]
-        + [(run, f, lead) for run in ("dynamic_part1", "handling_part12") for f, lead in zala_pairs]
+        [
+            ("AstaZero/ASta_040719_platoon5", "2_Audi_A6", "1_Tesla_Model_3"),
+            ("AstaZero/ASta_040719_platoon5", "3_BMW_X5", "2_Audi_A6"),
+        ]
+        + [(f"ZalaZone/{run}", f, lead) for run in ("dynamic_part1", "handling_part12") for f, lead in zala_pairs]
     )
-    handling = [e for e in events if e.recording == "handling_part12"]
+    handling = [e for e in events if e.recording == "ZalaZone/handling_part12"]
     # Blank cells of vehicle 6 break both of its pairs; the others run the whole file.
     assert [(e.leader_id[0], e.event_id.split("/")[-1], e.n_samples) for e in handling] == [
         ("4", "0", 400), ("5", "0", 150), ("5", "155", 245), ("6", "0", 150), ("6", "155", 245), ("7", "0", 400),
@@ -298,7 +304,7 @@ def test_release_folder_extracts_every_pair_with_a_gap_column(tmp_path):
     assert first.t0 == 5370.0 and first.dt == 0.1 and "/positions/" not in first.event_id
     np.testing.assert_allclose(first.gap, 24.0)  # IVS4: the gap in front of vehicle 5
     assert (first.leader_length, first.follower_length) == (4.901, 4.011)  # from Veh_specifications.csv, mm
-    asta = [e for e in events if e.recording == "ASta_040719_platoon5"]
+    asta = [e for e in events if e.recording == "AstaZero/ASta_040719_platoon5"]
     assert [(e.leader_length, e.follower_length) for e in asta] == [(4.694, 4.939), (4.939, 4.922)]
     np.testing.assert_allclose(first.v_follower, platoon(400, n=9)["Speed5"])
 
@@ -345,7 +351,7 @@ def test_positions_gap_option_reads_pairs_without_ivs_and_says_so(tmp_path):
     events = load_unit(path, Criteria(), gap="positions")
     assert [(e.leader_id[0], "/positions/" in e.event_id) for e in events] == [("1", True), ("2", False)]
     by_positions, by_ivs = events
-    assert by_positions.event_id == "openacc/part3/2_Audi_A6-1_Tesla_Model_3/positions/0"
+    assert by_positions.event_id == "openacc/Casale/part3/2_Audi_A6-1_Tesla_Model_3/positions/0"
     centre_distance = cols["E1"] - cols["E2"]  # same N: the vehicles drive east, vehicle 1 in front
     np.testing.assert_allclose(by_positions.gap, centre_distance - (4.694 + 4.939) / 2, rtol=1e-12)
     np.testing.assert_allclose(by_ivs.gap, 22.0)  # a pair with IVS keeps it; BMW X5 is not in the sheet
@@ -439,3 +445,56 @@ def test_a_speed_far_below_zero_or_a_column_of_the_other_sign_is_a_damaged_file(
     cols["Speed1"] = -cols["Speed1"]  # checked as recorded: not a store of 0 m/s
     with pytest.raises(DataError, match=r"b\.csv: column Speed1 has speed -2\d(\.\d+)? m/s, below -1 m/s"):
         load_unit(write(tmp_path / "b.csv", cols), Criteria())
+
+
+# --- the findings on real release folders (issue 34): each file named with its real reason -------------------
+
+
+def test_two_campaigns_with_the_same_file_names_stay_apart(tmp_path):
+    for campaign in ("Casale", "JRC_low_speed"):
+        (tmp_path / campaign).mkdir()
+        write(tmp_path / campaign / "part4.csv", platoon())
+    events = load_events("openacc", tmp_path, progress=False)
+    assert [e.recording for e in events] == ["Casale/part4"] * 2 + ["JRC_low_speed/part4"] * 2
+    assert len({e.event_id for e in events}) == 4
+    assert events[2].event_id == "openacc/JRC_low_speed/part4/2_Audi_A6-1_Tesla_Model_3/0"
+
+
+def test_an_empty_file_is_refused_as_empty(tmp_path):
+    (tmp_path / "handling_part21.csv").write_bytes(b"")
+    with pytest.raises(DataError, match=r"empty file \(0 bytes\)") as info:
+        load_unit(tmp_path / "handling_part21.csv", Criteria())
+    assert info.value.path == tmp_path / "handling_part21.csv"
+
+
+def test_nul_padding_after_the_last_complete_row_is_cut_and_the_rows_before_read(tmp_path):
+    path = write(tmp_path / "handling_part12.csv", platoon())
+    text = path.read_bytes()
+    cut = text.rfind(b"\n", 0, len(text) - 1) + 20  # inside the last row: that row is incomplete
+    path.write_bytes(text[:cut] + b"\x00" * 4096)
+    events = load_unit(path, Criteria())
+    assert [e.n_samples for e in events] == [N_ROWS - 1, N_ROWS - 1]  # every complete row, the cut one left out
+    np.testing.assert_allclose(events[0].v_follower, platoon()["Speed2"][: N_ROWS - 1])
+
+
+def test_single_vehicle_files_have_no_leader(tmp_path):
+    cols = platoon(n=1)
+    with pytest.raises(DataError, match="no leader: only vehicle 1 is recorded"):
+        load_unit(write(tmp_path / "solo.csv", cols), Criteria())
+    single = {"Time": cols["Time"], "Speed": cols["Speed1"], "Lat": cols["E1"] * 0, "Lon": cols["E1"] * 0}
+    with pytest.raises(DataError, match="no leader: a single-vehicle file"):
+        load_unit(write(tmp_path / "single.csv", single), Criteria())
+
+
+def test_the_lookup_table_is_metadata_and_every_side_file_is_listed(tmp_path):
+    root = release(tmp_path / "OpenACC")
+    table = root / "ZalaZone" / "Long_setting_vehs_in_mixed_timegap_experiment_handling.csv"
+    table.write_text("filename,Long timegap setting\nhandling_part12,BMW_I3/MERCEDES_GLE450\n")
+    (root / "ZalaZone" / "Zala_notes.txt").write_text("Columns description: ...\n")
+    assert classify(table).startswith("note: metadata (lookup table")
+    extraction = extract_events("openacc", root, progress=False, strict=True)  # the table stops nothing
+    listed = {Path(s.file).name: (s.kind, s.reason) for s in extraction.skipped}
+    assert listed[table.name] == ("not data", classify(table))
+    assert listed["Zala_notes.txt"] == ("not data", "note: documentation (README or campaign notes)")
+    assert listed["AstaZero_veh_specifications.csv"] == ("not data", "note: vehicle specification sheet")
+    assert {"README.md", "readme.txt", "README.pdf", "LICENSE", "copyright.txt", "AstaZero_notes.txt"} <= set(listed)

@@ -30,7 +30,9 @@ Pairs whose vehicles the sheet does not list are left out.
 
 Ids: ``follower_id`` and ``leader_id`` are the vehicle numbers (``"2"``), followed by the vehicle's name from the
 ``Vehicle_order`` metadata line when that line names at least as many vehicles as the highest number
-(``"2_Tesla_Model_3"``); the line may list more names than ``Number_of_vehicles``. ``recording`` is the file stem.
+(``"2_Tesla_Model_3"``); the line may list more names than ``Number_of_vehicles``. ``recording`` is
+``<campaign folder>/<file stem>`` (``ZalaZone/handling_part12``) and the event id starts with it, so campaigns
+whose files share names stay apart.
 Where ``Driver{i}`` columns exist, the leader's driver is a run key, so each event has one ``leader_type``
 (``"HV"`` for ``Human``, ``"ACC"``). Vehicle lengths come from the specification sheet where it names the vehicle
 (NaN otherwise; a sheet that cannot be read leaves them NaN unless ``gap="positions"`` needs them, which is then
@@ -49,7 +51,9 @@ plausible m/s and every stored value plausible (:mod:`editfollower.data.plausibi
 the distance the vehicles cover per step must match their speed within a factor of 2 (a speed column in km/h
 moves 3.6 times too fast). A NaN ``Time`` or a time axis off the 0.1 s grid (beyond a tenth of a step: stamps
 that drift in their last digits are on it) is an error, not an invalid sample; rows empty in every column
-(separator-only padding) are skipped.
+(separator-only padding) are skipped. A 0-byte file is refused as an empty file; NUL padding after the last
+complete row (an interrupted copy) is cut off and the rows before it are read. A file with a single vehicle is
+refused as having no leader.
 """
 
 from __future__ import annotations
@@ -66,6 +70,7 @@ import pyarrow.csv as pacsv
 from editfollower.core.errors import DataError
 from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs, list_files, require_finite
+from editfollower.data.openacc_sheets import name_key, read_lengths
 from editfollower.data.plausibility import check_events, check_plausible, speed_along_travel
 
 DT = 0.1  # [s] every OpenACC campaign is resampled to 10 Hz
@@ -83,16 +88,10 @@ DATA = "data"
 SPEC_SHEET = "note: vehicle specification sheet"
 DOCUMENTATION = "note: documentation (README or campaign notes)"
 LICENCE = "note: licence or copyright file"
+LOOKUP_TABLE = "note: metadata (lookup table of the long-setting vehicles in mixed-setting runs)"
 NOT_CSV = "note: not a CSV file"
 DOC_SUFFIXES = {".pdf", ".md", ".txt", ".rst", ".html", ".htm", ".doc", ".docx", ".odt", ".rtf"}
 LICENCE_NAME = re.compile(r"^(licen[cs]e|copying|copyright)", re.IGNORECASE)
-
-#: Vehicle lengths a specification sheet may give [m]: a small city car to a long articulated truck. A value
-#: outside means the sheet's unit or column was misread.
-VEHICLE_LENGTH_RANGE = (2.0, 25.0)  # [m]
-LENGTH_UNITS = {"mm": 1000.0, "cm": 100.0, "m": 1.0}  # units per metre
-LENGTH_UNIT = re.compile(r"[(\[]\s*(mm|cm|m)\s*[)\]]", re.IGNORECASE)
-NUMBER = re.compile(r"[-+]?\d+(?:\.\d*)?")
 
 
 def classify(path: str | Path) -> str:
@@ -102,12 +101,15 @@ def classify(path: str | Path) -> str:
         ``"data"``, or one of ``"note: vehicle specification sheet"`` (``*specification*``), ``"note: licence or
         copyright file"`` (``LICENSE*``, ``LICENCE*``, ``COPYING*``, ``copyright*``), ``"note: documentation
         (README or campaign notes)"`` (``README*``, ``*notes*``, ``.pdf``, ``.md``, ``.txt``...) and ``"note: not
-        a CSV file"``. Only the name is read, so damaged runs still classify as data (and fail to load).
+        a CSV file"``; the ZalaZone lookup table of long-setting vehicles (``Long_setting_vehs_*``) is metadata.
+        Only the name is read, so damaged runs still classify as data (and fail to load).
     """
     name = Path(path).name
     stem, suffix = Path(name).stem.lower(), Path(name).suffix.lower()
     if "specification" in stem:
         return SPEC_SHEET
+    if stem.startswith("long_setting") or stem.startswith("long setting"):
+        return LOOKUP_TABLE
     if LICENCE_NAME.match(name):
         return LICENCE
     if stem.startswith("readme") or "notes" in stem or suffix in DOC_SUFFIXES:
@@ -123,15 +125,20 @@ def is_data_file(path: str | Path) -> bool:
 
 
 def discover(path: Path) -> list[Path]:
-    """Every OpenACC platoon CSV under ``path`` (or ``path`` itself), without the files that are not runs."""
-    files = list_files(path, ["*.csv"], "OpenACC platoon CSV files")
+    """Every file under ``path`` (or ``path`` itself): the platoon CSVs and the files beside them (notes, sheets,
+    licences, the lookup table), which the extraction sets aside and lists with :func:`classify`'s note.
+
+    Raises:
+        DataError: no such path, or a directory without any platoon CSV.
+    """
+    files = list_files(path, ["*"], "OpenACC platoon CSV files")
     if Path(path).is_file():
         return files
-    runs = [f for f in files if is_data_file(f)]
-    if not runs:
+    files = [f for f in files if not f.name.startswith(".")]  # .DS_Store and the like: not part of a release
+    if not any(is_data_file(f) for f in files):
         notes = ", ".join(sorted({classify(f)[len("note: ") :] for f in files}))
         raise DataError(f"directory holds no OpenACC platoon CSV files, only: {notes}", path)
-    return runs
+    return files
 
 
 def no_events_hint(criteria: Criteria, options: dict) -> str:
@@ -153,6 +160,8 @@ def split_header(path: Path) -> tuple[dict[str, list[str]], list[str], int]:
     """
     metadata: dict[str, list[str]] = {}
     try:
+        if path.stat().st_size == 0:
+            raise DataError("empty file (0 bytes)", path)
         with open(path, newline="", encoding="utf-8-sig", errors="replace") as file:
             for skip, fields in enumerate(csv.reader(file)):
                 fields = [f.strip() for f in fields]
@@ -168,6 +177,19 @@ def split_header(path: Path) -> tuple[dict[str, list[str]], list[str], int]:
     except (OSError, csv.Error) as error:
         raise DataError(f"cannot read ({error})", path) from None
     raise DataError("no header line starting with Time (not an OpenACC platoon file?)", path)
+
+
+def complete_rows(path: Path) -> bytes:
+    """The file's bytes, cut before NUL padding (an interrupted copy pads with NUL) at the last complete line."""
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise DataError(f"cannot read ({error})", path) from None
+    nul = data.find(b"\x00")
+    if nul < 0:
+        return data
+    end = data.rfind(b"\n", 0, nul)
+    return data[: end + 1] if end >= 0 else b""
 
 
 def read_platoon(path: Path) -> tuple[dict[str, list[str]], dict[str, np.ndarray]]:
@@ -190,11 +212,13 @@ def read_platoon(path: Path) -> tuple[dict[str, list[str]], dict[str, np.ndarray
         if canonical in wanted:
             raise DataError(f"column {name} appears twice in the header", path)
         wanted[canonical] = name
+    if not any(c.startswith("Speed") for c in wanted) and any(n.lower() == "speed" for n in names):
+        raise DataError("no leader: a single-vehicle file (one Speed column, no Speed{i} of a platoon)", path)
     types = {name: pa.string() if canonical.startswith("Driver") else pa.float64() for canonical, name in
              wanted.items()}  # fmt: skip
     try:
         table = pacsv.read_csv(
-            path,
+            pa.BufferReader(complete_rows(path)),
             read_options=pacsv.ReadOptions(skip_rows=skip),
             convert_options=pacsv.ConvertOptions(include_columns=list(wanted.values()), column_types=types),
         )
@@ -219,6 +243,8 @@ def recorded_vehicles(columns: dict[str, np.ndarray], path: Path) -> list[int]:
     vehicles = sorted(int(name[5:]) for name in columns if name.startswith("Speed"))
     if not vehicles:
         raise DataError("missing column(s) Speed1, Speed2 (no Speed{i} columns)", path)
+    if len(vehicles) == 1:
+        raise DataError(f"no leader: only vehicle {vehicles[0]} is recorded (Speed{vehicles[0]})", path)
     return vehicles
 
 
@@ -342,63 +368,6 @@ def vehicle_ids(names: list[str]) -> list[str]:
     return [f"{i}_{name}" if name else str(i) for i, name in enumerate(safe, start=1)]
 
 
-def name_key(name: str) -> str:
-    """A vehicle name as both files spell it: ``"Audi (A8)"``, ``"AUDI_A8"`` -> ``"audia8"``."""
-    return re.sub(r"[^0-9a-z]", "", name.lower())
-
-
-def units_per_metre(label: str, values: list[float], sheet: Path) -> float:
-    """Units per metre of a length column: from its label (``"Length (mm)"``), else from the values' size."""
-    unit = LENGTH_UNIT.search(label)
-    if unit:
-        return LENGTH_UNITS[unit.group(1).lower()]
-    finite = [v for v in values if math.isfinite(v)]
-    if not finite:
-        raise DataError(f"the {label!r} column holds no number", sheet)
-    typical = float(np.median(finite))
-    return 1000.0 if typical > 1000 else 100.0 if typical > 100 else 1.0  # mm, cm or m for 2-25 m vehicles
-
-
-def read_lengths(sheet: Path) -> dict[str, float]:
-    """Vehicle lengths [m] of one specification sheet, by :func:`name_key` of the vehicle name.
-
-    The sheet has a vehicle per row (names first, a column whose label holds ``length``) or, transposed, a
-    vehicle per column (names in the header, a row whose first cell holds ``length``). Vehicles without a
-    number are left out.
-
-    Raises:
-        DataError: unreadable sheet, no length column, or a length outside :data:`VEHICLE_LENGTH_RANGE`.
-    """
-    try:
-        with open(sheet, newline="", encoding="utf-8-sig", errors="replace") as file:
-            rows = [[cell.strip() for cell in row] for row in csv.reader(file) if any(cell.strip() for cell in row)]
-    except (OSError, csv.Error) as error:
-        raise DataError(f"cannot read the specification sheet ({error})", sheet) from None
-    if not rows:
-        raise DataError("empty specification sheet", sheet)
-    header = rows[0]
-    column = next((k for k, label in enumerate(header) if k > 0 and "length" in label.lower()), None)
-    if column is not None:
-        label, cells = header[column], [(row[0], row[column]) for row in rows[1:] if len(row) > column]
-    else:
-        row = next((r for r in rows[1:] if "length" in r[0].lower()), None)
-        if row is None:
-            raise DataError("specification sheet has no vehicle length column", sheet)
-        label, cells = row[0], list(zip(header[1:], row[1:], strict=False))
-    numbers = [NUMBER.search(value.replace(",", "")) for _, value in cells]
-    values = [float(m.group()) if m else math.nan for m in numbers]
-    per_metre = units_per_metre(label, values, sheet)
-    lengths = {}
-    low, high = VEHICLE_LENGTH_RANGE
-    for (name, _), value in zip(cells, values, strict=True):
-        if not (name and math.isfinite(value)):
-            continue
-        if not low <= value / per_metre <= high:
-            raise DataError(f"vehicle {name!r} is {value / per_metre:.2f} m long by column {label!r}", sheet)
-        lengths.setdefault(name_key(name), value / per_metre)
-    return lengths
-
-
 def vehicle_lengths(path: Path, names: list[str], strict: bool) -> dict[int, float]:
     """Length [m] of each named vehicle 1..n that the specification sheets beside ``path`` list.
 
@@ -508,6 +477,7 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
     if not is_data_file(path):
         raise DataError(f"{classify(path)[len('note: ') :]}, not an OpenACC platoon run", path)
     metadata, c, frame, vehicles = read_run(path)
+    recording = run_name(path)
     pairs = platoon_pairs(c, vehicles, gap, path)
     names = vehicle_names(metadata, vehicles[-1])
     ids = vehicle_ids(names)
@@ -529,9 +499,9 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
             rows = slice(start, stop)
             events.append(
                 Event(
-                    event_id=f"openacc/{path.stem}/{ids[follow - 1]}-{ids[lead - 1]}/{marker}{frame[start]}",
+                    event_id=f"openacc/{recording}/{ids[follow - 1]}-{ids[lead - 1]}/{marker}{frame[start]}",
                     source="openacc",
-                    recording=path.stem,
+                    recording=recording,
                     follower_id=ids[follow - 1],
                     leader_id=ids[lead - 1],
                     dt=DT,
@@ -546,6 +516,13 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
             )
     check_events(path, events)
     return events
+
+
+def run_name(path: Path) -> str:
+    """``<campaign>/<stem>``: the campaign folder keeps runs of two campaigns apart (``Casale/part4.csv`` and
+    ``JRC_low_speed/part4.csv``); a file with no folder above it is just its stem."""
+    campaign = path.parent.name
+    return f"{campaign}/{path.stem}" if campaign else path.stem
 
 
 def pair_runs(
