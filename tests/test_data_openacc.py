@@ -498,3 +498,15 @@ def test_the_lookup_table_is_metadata_and_every_side_file_is_listed(tmp_path):
     assert listed["Zala_notes.txt"] == ("not data", "note: documentation (README or campaign notes)")
     assert listed["AstaZero_veh_specifications.csv"] == ("not data", "note: vehicle specification sheet")
     assert {"README.md", "readme.txt", "README.pdf", "LICENSE", "copyright.txt", "AstaZero_notes.txt"} <= set(listed)
+
+
+def test_a_bad_option_value_is_one_error_before_any_file_is_read(tmp_path):
+    for name in ("part1.csv", "part2.csv", "part3.csv"):
+        write(tmp_path / name, platoon())
+    with pytest.raises(DataError, match="option gap must be one of ivs, positions, got 'ipv'") as info:
+        extract_events("openacc", tmp_path, progress=False, gap="ipv")
+    assert str(tmp_path) not in str(info.value)  # about the option, not about a file
+    with pytest.raises(DataError, match="option max_fill must be a number of seconds >= 0, got -1.0"):
+        extract_events("openacc", tmp_path, progress=False, max_fill=-1.0)
+    with pytest.raises(DataError, match="option gap must be one of"):
+        load_unit(tmp_path / "part1.csv", Criteria(), gap="ipv")  # a direct call is checked too

@@ -285,6 +285,8 @@ def _checked_module(source: str, engine: str, options: dict[str, Any]) -> Module
             f"unknown option(s) {', '.join(unknown)} for source {source!r}; "
             f"its options are: {', '.join(known) or 'none'}"
         )
+    if hasattr(module, "check_options"):  # a bad value: one error now, not one per file
+        module.check_options(options)
     if engine == "ray":
         import_ray()
     return module

@@ -141,6 +141,20 @@ def discover(path: Path) -> list[Path]:
     return files
 
 
+def check_options(options: dict) -> None:
+    """Refuse a bad option value once, before any file is read (the driver calls this; so does :func:`load_unit`).
+
+    Raises:
+        DataError: ``gap`` not one of :data:`GAP_OPTIONS`, or ``max_fill`` [s] not a finite number >= 0.
+    """
+    gap = options.get("gap", "ivs")
+    if gap not in GAP_OPTIONS:
+        raise DataError(f"option gap must be one of {', '.join(GAP_OPTIONS)}, got {gap!r}")
+    max_fill = options.get("max_fill", 1.0)
+    if isinstance(max_fill, bool) or not isinstance(max_fill, int | float) or not 0 <= max_fill < math.inf:
+        raise DataError(f"option max_fill must be a number of seconds >= 0, got {max_fill!r}")
+
+
 def no_events_hint(criteria: Criteria, options: dict) -> str:
     """Advice when nothing was found."""
     hint = "OpenACC runs are often split by NaN stretches"
@@ -472,8 +486,7 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
     Raises:
         DataError: a file that is not a platoon run, or a damaged one (the message names the file).
     """
-    if gap not in GAP_OPTIONS:
-        raise DataError(f"option gap must be one of {', '.join(GAP_OPTIONS)}, got {gap!r}")
+    check_options({"max_fill": max_fill, "gap": gap})
     if not is_data_file(path):
         raise DataError(f"{classify(path)[len('note: ') :]}, not an OpenACC platoon run", path)
     metadata, c, frame, vehicles = read_run(path)

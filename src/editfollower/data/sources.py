@@ -14,6 +14,8 @@ and optionally:
 - ``classify(path: Path) -> str``: ``"data"`` for a unit, or a note starting with ``"note: "`` for a file that
   ships with the data but is not data (a specification sheet, a README). Without it, :data:`NON_DATA_NAMES`
   decide. Only files found in a directory are classified: a file named on its own is always loaded.
+- ``check_options(options: dict) -> None``: refuse a bad option value with a
+  :class:`~editfollower.core.errors.DataError` before any file is read, so it is reported once.
 - ``unit_files(unit: Path) -> list[Path]``: every file one unit reads (default: the unit alone); what is copied
   when the input is on object storage (a HighD recording reads two meta files beside its tracks).
 """
