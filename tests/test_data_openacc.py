@@ -217,7 +217,7 @@ def test_fill_short_gaps_only_fills_bounded_stretches():
 def test_discover_and_empty_directory(tmp_path):
     with pytest.raises(DataError, match="holds no OpenACC"):
         discover(tmp_path)
-    write(tmp_path / "platoon2.csv", platoon())
+    write(tmp_path / "platoon2.csv", platoon(310))
     write(tmp_path / "platoon1.csv", platoon())
     (tmp_path / "notes.txt").write_text("Columns description: ...")
     assert [p.name for p in discover(tmp_path)] == ["notes.txt", "platoon1.csv", "platoon2.csv"]
@@ -451,9 +451,9 @@ def test_a_speed_far_below_zero_or_a_column_of_the_other_sign_is_a_damaged_file(
 
 
 def test_two_campaigns_with_the_same_file_names_stay_apart(tmp_path):
-    for campaign in ("Casale", "JRC_low_speed"):
+    for campaign, n_rows in (("Casale", N_ROWS), ("JRC_low_speed", N_ROWS + 10)):
         (tmp_path / campaign).mkdir()
-        write(tmp_path / campaign / "part4.csv", platoon())
+        write(tmp_path / campaign / "part4.csv", platoon(n_rows))
     events = load_events("openacc", tmp_path, progress=False)
     assert [e.recording for e in events] == ["Casale/part4"] * 2 + ["JRC_low_speed/part4"] * 2
     assert len({e.event_id for e in events}) == 4
@@ -510,3 +510,22 @@ def test_a_bad_option_value_is_one_error_before_any_file_is_read(tmp_path):
         extract_events("openacc", tmp_path, progress=False, max_fill=-1.0)
     with pytest.raises(DataError, match="option gap must be one of"):
         load_unit(tmp_path / "part1.csv", Criteria(), gap="ipv")  # a direct call is checked too
+
+
+def test_a_true_duplicate_is_set_aside_and_listed(tmp_path):
+    for campaign in ("JRC_low_speed", "JRC_low_speed_copy"):
+        (tmp_path / campaign).mkdir()
+        write(tmp_path / campaign / "part5.csv", platoon())
+    (tmp_path / "JRC_low_speed" / "part6.csv").write_bytes((tmp_path / "JRC_low_speed" / "part5.csv").read_bytes())
+    write(tmp_path / "JRC_low_speed" / "part7.csv", platoon(310))  # the same size class, other bytes: kept
+    for name in ("empty1.csv", "empty2.csv"):  # equal (empty) bytes, but each refused with its own reason
+        (tmp_path / name).write_bytes(b"")
+    extraction = extract_events("openacc", tmp_path, progress=False)
+    assert sorted({e.recording for e in extraction.events}) == ["JRC_low_speed/part5", "JRC_low_speed/part7"]
+    duplicates = [(Path(s.file).relative_to(tmp_path).as_posix(), s.reason) for s in extraction.skipped
+                  if s.kind == "duplicate"]  # fmt: skip
+    first = str(tmp_path / "JRC_low_speed" / "part5.csv")
+    assert duplicates == [("JRC_low_speed/part6.csv", f"the same content as {first}"),
+                          ("JRC_low_speed_copy/part5.csv", f"the same content as {first}")]  # fmt: skip
+    assert [Path(s.file).name for s in extraction.problems] == ["empty1.csv", "empty2.csv"]
+    assert "2 duplicate file(s) set aside" in extraction.summary()

@@ -29,7 +29,17 @@ from editfollower.data.common import Criteria, require_events
 from editfollower.data.engines import ENGINES, import_ray, unit_results
 from editfollower.data.remote import is_uri
 from editfollower.data.sources import loader_module, loader_options
-from editfollower.data.units import DATA_ERROR, INTERNAL_ERROR, NOT_DATA, Skipped, UnitResult, UnitTask, plan_units
+from editfollower.data.units import (
+    DATA_ERROR,
+    DUPLICATE,
+    INTERNAL_ERROR,
+    NOT_DATA,
+    SET_ASIDE,
+    Skipped,
+    UnitResult,
+    UnitTask,
+    plan_units,
+)
 
 
 class SkippedFilesWarning(UserWarning):
@@ -58,7 +68,7 @@ class Extraction:
     @property
     def problems(self) -> list[Skipped]:
         """The skipped units that should have been data (everything but the recognised non-data files)."""
-        return [s for s in self.skipped if s.kind != NOT_DATA]
+        return [s for s in self.skipped if s.kind not in SET_ASIDE]
 
     def summary(self) -> str:
         """One line: how many files were skipped and why, and how many non-data files were set aside."""
@@ -66,9 +76,13 @@ class Extraction:
         kinds = {kind: sum(s.kind == kind for s in problems) for kind in (DATA_ERROR, INTERNAL_ERROR)}
         words = ", ".join(f"{n} {kind}{'s' if n > 1 else ''}" for kind, n in kinds.items() if n)
         parts = [f"{len(problems)} of {self.units} file(s) skipped ({words})"] if problems else ["no file skipped"]
-        ignored = len(self.skipped) - len(problems)
-        if ignored:
-            parts.append(f"{ignored} non-data file(s) set aside (README, specification sheet...)")
+        aside = {
+            NOT_DATA: "non-data file(s) set aside (README, specification sheet...)",
+            DUPLICATE: "duplicate file(s) set aside (the same content as an earlier file)",
+        }
+        for kind, words in aside.items():
+            if n := sum(s.kind == kind for s in self.skipped):
+                parts.append(f"{n} {words}")
         return "; ".join(parts)
 
 
@@ -304,7 +318,7 @@ def _require_some(
     """No event at all: the first file's error when files could not be used, else ``NoEventsError``."""
     if n_events:
         return
-    problems = [s for s in skipped if s.kind != NOT_DATA]
+    problems = [s for s in skipped if s.kind not in SET_ASIDE]
     if problems:
         more = f" ({len(problems)} of {units} files could not be used, none gave an event)" if units > 1 else ""
         raise DataError(problems[0].reason + more)

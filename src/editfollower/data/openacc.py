@@ -82,6 +82,8 @@ CANONICAL = {"speed": "Speed", "ivs": "IVS", "e": "E", "n": "N", "u": "U", "lat"
 LEADER_TYPES = {"human": "HV", "acc": "ACC"}
 SPEED_POSITION_RATIO = (0.5, 2.0)  # accepted range of (distance covered) / (speed * dt)
 GAP_OPTIONS = ("ivs", "positions")
+#: the extraction sets aside a run whose bytes repeat an earlier run's (a campaign copied twice into a release)
+SKIP_DUPLICATES = True
 
 #: What :func:`classify` answers for a platoon run; every other answer starts with ``"note: "``.
 DATA = "data"

@@ -16,6 +16,9 @@ and optionally:
   decide. Only files found in a directory are classified: a file named on its own is always loaded.
 - ``check_options(options: dict) -> None``: refuse a bad option value with a
   :class:`~editfollower.core.errors.DataError` before any file is read, so it is reported once.
+- ``SKIP_DUPLICATES = True``: a local unit whose files hold the same bytes as an earlier unit's is set aside as a
+  duplicate (listed, not a problem) rather than extracted twice; for sources whose ids come from the file's place
+  (OpenACC), where a copy would otherwise give a second set of events.
 - ``unit_files(unit: Path) -> list[Path]``: every file one unit reads (default: the unit alone); what is copied
   when the input is on object storage (a HighD recording reads two meta files beside its tracks).
 """

@@ -8,6 +8,7 @@ exception of a unit becomes part of its :class:`UnitResult`, so one file never s
 
 from __future__ import annotations
 
+import hashlib
 import tempfile
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -25,12 +26,15 @@ from editfollower.data.sources import loader_module, non_data_note
 DATA_ERROR = "data error"
 INTERNAL_ERROR = "internal error"
 NOT_DATA = "not data"
+DUPLICATE = "duplicate"  # a local unit with the bytes of an earlier one (loaders with SKIP_DUPLICATES)
+#: kinds that list a file without counting it as a problem (no exit status 3, nothing for ``--strict`` to stop)
+SET_ASIDE = frozenset({NOT_DATA, DUPLICATE})
 
 
 @dataclass(frozen=True)
 class Skipped:
-    """A file that gave no events: which, what kind of problem (:data:`DATA_ERROR`, :data:`INTERNAL_ERROR`,
-    :data:`NOT_DATA`), why, and the exception's type (empty for non-data files)."""
+    """A file that gave no events: which, what kind of problem (:data:`DATA_ERROR`, :data:`INTERNAL_ERROR`) or
+    why it was set aside (:data:`SET_ASIDE`), why, and the exception's type (empty for files set aside)."""
 
     file: str
     kind: str
@@ -90,7 +94,44 @@ def plan_units(source: str, path: str | Path, module: ModuleType) -> tuple[list[
         key = unit.relative_to(base).as_posix() if unit.is_relative_to(base) else unit.name
         tasks.append(UnitTask(source, len(tasks), key, str(unit), str(unit)))
     _require_data(tasks, ignored, path)
-    return tasks, ignored
+    if not getattr(module, "SKIP_DUPLICATES", False):
+        return tasks, ignored
+    tasks, duplicates = _set_aside_duplicates(tasks, module)
+    return tasks, ignored + duplicates
+
+
+def _set_aside_duplicates(tasks: list[UnitTask], module: ModuleType) -> tuple[list[UnitTask], list[Skipped]]:
+    """The local units without the ones whose files hold the same bytes as an earlier unit's (the same file given
+    twice, a campaign copied into two folders), re-indexed, and a :data:`DUPLICATE` entry for each left out.
+
+    Only units of the same total size are hashed, so a folder without duplicates costs a ``stat`` per file;
+    empty units are never duplicates (each is refused with its own reason).
+    """
+    files = {t.index: module.unit_files(Path(t.path)) if hasattr(module, "unit_files") else [Path(t.path)]
+             for t in tasks}  # fmt: skip
+    sizes = {i: sum(f.stat().st_size for f in fs if f.is_file()) for i, fs in files.items()}
+    same_size: dict[int, list[UnitTask]] = {}
+    for task in tasks:
+        if sizes[task.index]:
+            same_size.setdefault(sizes[task.index], []).append(task)
+    first_of: dict[str, UnitTask] = {}
+    duplicates: dict[int, Skipped] = {}
+    for group in (g for g in same_size.values() if len(g) > 1):
+        for task in group:
+            digest = hashlib.sha256()
+            for f in files[task.index]:
+                if f.is_file():
+                    with open(f, "rb") as file:  # in blocks: units can be gigabytes
+                        for block in iter(lambda file=file: file.read(1 << 20), b""):
+                            digest.update(block)
+            first = first_of.setdefault(digest.hexdigest(), task)
+            if first is not task:
+                duplicates[task.index] = Skipped(task.display, DUPLICATE, f"the same content as {first.display}")
+    if not duplicates:
+        return tasks, []
+    kept = [t for t in tasks if t.index not in duplicates]
+    kept = [UnitTask(t.source, k, t.key, t.path, t.display, t.remote, t.fetch) for k, t in enumerate(kept)]
+    return kept, [duplicates[i] for i in sorted(duplicates)]
 
 
 def _require_data(tasks: list[UnitTask], ignored: list[Skipped], path: str | Path) -> None:
