@@ -529,3 +529,17 @@ def test_a_true_duplicate_is_set_aside_and_listed(tmp_path):
                           ("JRC_low_speed_copy/part5.csv", f"the same content as {first}")]  # fmt: skip
     assert [Path(s.file).name for s in extraction.problems] == ["empty1.csv", "empty2.csv"]
     assert "2 duplicate file(s) set aside" in extraction.summary()
+
+
+def test_a_gap_jump_breaks_the_event(tmp_path):
+    cols = platoon(400)
+    cols["IVS1"][:200] = 91.0  # then 77, 63, 49, 35, 21 m within 0.5 s: more than speeds and positions allow
+    cols["IVS1"][200:] = np.where(np.arange(200) < 5, 77.0 - 14.0 * np.arange(200), 21.0)
+    cols["IVS2"][300:] += 1.5  # a step of 1.5 m that the positions do not make (the speeds would allow it)
+    events = load_unit(write(tmp_path / "a.csv", cols), Criteria())
+    # each step of the jump starts a run (the short ones are dropped), and so does the step of IVS2
+    assert [(e.leader_id[0], e.event_id.split("/")[-1], e.n_samples) for e in events] == [
+        ("1", "0", 200), ("1", "204", 196), ("2", "0", 300)]  # fmt: skip
+    smooth = platoon(400)
+    smooth["IVS1"] += 0.3 * np.sin(np.arange(400) / 7.0)  # gap noise within the tolerances: one event each
+    assert [e.n_samples for e in load_unit(write(tmp_path / "b.csv", smooth), Criteria())] == [400, 400]

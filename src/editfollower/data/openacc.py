@@ -53,7 +53,8 @@ moves 3.6 times too fast). A NaN ``Time`` or a time axis off the 0.1 s grid (bey
 that drift in their last digits are on it) is an error, not an invalid sample; rows empty in every column
 (separator-only padding) are skipped. A 0-byte file is refused as an empty file; NUL padding after the last
 complete row (an interrupted copy) is cut off and the rows before it are read. A file with a single vehicle is
-refused as having no leader.
+refused as having no leader. A step where the gap jumps (its change departs from the relative speed's by more than
+:data:`GAP_JUMP`, or from the positions' by more than :data:`IVS_POSITION_JUMP`) starts a new run.
 """
 
 from __future__ import annotations
@@ -81,6 +82,10 @@ CANONICAL = {"speed": "Speed", "ivs": "IVS", "e": "E", "n": "N", "u": "U", "lat"
              "driver": "Driver"}  # fmt: skip
 LEADER_TYPES = {"human": "HV", "acc": "ACC"}
 SPEED_POSITION_RATIO = (0.5, 2.0)  # accepted range of (distance covered) / (speed * dt)
+GAP_JUMP = 8.0  # [m] per 0.1 s step beyond the relative speed's share: 80 m/s, far above GNSS noise
+#: [m] largest change in one step of (distance between the positions - IVS), which is the two half lengths, a
+#: constant: a larger one is an IVS that jumps where the positions do not
+IVS_POSITION_JUMP = 1.0
 GAP_OPTIONS = ("ivs", "positions")
 #: the extraction sets aside a run whose bytes repeat an earlier run's (a campaign copied twice into a release)
 SKIP_DUPLICATES = True
@@ -501,8 +506,9 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
     max_samples = 0 if criteria.require_valid else round(max_fill / DT)
     events = []
     for lead, follow, source in pairs:
-        if source == "ivs":
+        if source == "ivs":  # the whole column: a corrupt value must not hide in a run too short to keep
             raw_gap = c[f"IVS{lead}"]
+            check_plausible(path, gap=raw_gap, what=f"column IVS{lead}")
         elif lead in lengths and follow in lengths:
             raw_gap = position_distance(c, lead, follow) - 0.5 * (lengths[lead] + lengths[follow])
         else:
@@ -510,7 +516,9 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
         arrays = [fill_short_gaps(x, frame, max_samples) for x in (raw_gap, c[f"Speed{follow}"], c[f"Speed{lead}"])]
         driver = c.get(f"Driver{lead}")
         marker = "positions/" if source == "positions" else ""
-        for start, stop, leader_type in pair_runs(arrays, frame, driver, criteria):
+        both = source == "ivs" and position_kind(c, lead) and position_kind(c, lead) == position_kind(c, follow)
+        centre = position_distance(c, lead, follow) if both else None
+        for start, stop, leader_type in pair_runs(arrays, frame, driver, criteria, centre):
             rows = slice(start, stop)
             events.append(
                 Event(
@@ -540,8 +548,32 @@ def run_name(path: Path) -> str:
     return f"{campaign}/{path.stem}" if campaign else path.stem
 
 
+def jump_segments(arrays: list[np.ndarray], frame: np.ndarray, centre: np.ndarray | None) -> np.ndarray:
+    """(N,) int64 segment number of each row, one more after each step where a pair's gap jumps: its change
+    departs from the relative speed's by more than :data:`GAP_JUMP`, or from the positions' by more than
+    :data:`IVS_POSITION_JUMP`.
+
+    Args:
+        arrays: (N,) gap [m], follower speed [m/s], leader speed [m/s].
+        frame: (N,) time step index.
+        centre: (N,) distance between the two vehicles' positions [m] where the gap is IVS and both have
+            positions, else None.
+    """
+    gap, v_follower, v_leader = arrays
+    closing = (v_leader - v_follower) * DT
+    with np.errstate(invalid="ignore"):  # NaN steps are no jump: NaN samples break runs anyway
+        jump = np.abs(np.diff(gap) - (closing[:-1] + closing[1:]) / 2) > GAP_JUMP
+        if centre is not None:
+            jump |= np.abs(np.diff(centre - gap)) > IVS_POSITION_JUMP
+    return np.concatenate([[0], np.cumsum(jump & (np.diff(frame) == 1))])
+
+
 def pair_runs(
-    arrays: list[np.ndarray], frame: np.ndarray, driver: np.ndarray | None, criteria: Criteria
+    arrays: list[np.ndarray],
+    frame: np.ndarray,
+    driver: np.ndarray | None,
+    criteria: Criteria,
+    centre: np.ndarray | None = None,
 ) -> list[tuple[int, int, str]]:
     """``(start, stop, leader_type)`` of each run of one pair.
 
@@ -549,11 +581,14 @@ def pair_runs(
         arrays: (N,) gap [m], follower speed [m/s], leader speed [m/s] of the pair.
         frame: (N,) time step index.
         driver: (N,) the leader's ``Driver`` cells, or None: a driver change starts a new run.
+        centre: (N,) distance between the positions [m], or None (:func:`jump_segments`): a jump of the gap
+            starts a new run.
     """
     gap, v_follower, v_leader = arrays
+    segment = jump_segments(arrays, frame, centre)
     with np.errstate(invalid="ignore"):
         ok = (gap > criteria.min_gap) & (v_follower >= 0) & (v_leader >= 0)  # False at NaN
-    keys = [] if driver is None else [np.unique(driver, return_inverse=True)[1].reshape(-1)]
+    keys = [segment] if driver is None else [segment, np.unique(driver, return_inverse=True)[1].reshape(-1)]
     runs = []
     for start, stop in find_runs(frame, keys, ok, criteria.min_samples(DT)):
         leader_type = "" if driver is None else LEADER_TYPES.get(driver[start].lower(), driver[start])
