@@ -12,7 +12,7 @@ from editfollower.core.errors import DataError
 from editfollower.data import extract_events, load_events
 from editfollower.data.common import Criteria
 from editfollower.data.openacc import classify, discover, fill_short_gaps, is_data_file, load_unit
-from editfollower.data.openacc_sheets import read_lengths
+from editfollower.data.openacc_vehicles import read_lengths
 
 METADATA = [
     "Date,04,07,2019,,,,,,",
@@ -543,3 +543,44 @@ def test_a_gap_jump_breaks_the_event(tmp_path):
     smooth = platoon(400)
     smooth["IVS1"] += 0.3 * np.sin(np.arange(400) / 7.0)  # gap noise within the tolerances: one event each
     assert [e.n_samples for e in load_unit(write(tmp_path / "b.csv", smooth), Criteria())] == [400, 400]
+
+
+def test_meta_keeps_acc_distance_setting_from_the_lookup_table_and_the_make(tmp_path):
+    root = release(tmp_path / "OpenACC")
+    (root / "ZalaZone" / "Long_setting_vehs_in_mixed_timegap_experiment_handling.csv").write_text(
+        "filename,Long timegap setting\nhandling_part5,BMW_I3\nhandling_part12,BMW_I3/MERCEDES_GLE450\n"
+    )
+    events = load_events("openacc", root, progress=False)
+    handling = {e.follower_id: e.meta for e in events if e.recording == "ZalaZone/handling_part12"}
+    assert handling["5_BMW_I3"] == {"distance_setting": "L", "follower_make": "BMW", "follower_vehicle": "BMW_I3"}
+    assert handling["6_MERCEDES_GLE450"]["distance_setting"] == "L"
+    assert {handling[f]["distance_setting"] for f in ("7_JAGUAR_I_PACE", "8_TESLA_MODELX")} == {"S"}
+    dynamic = next(e.meta for e in events if e.recording == "ZalaZone/dynamic_part1")
+    assert (dynamic["acc"], dynamic["distance_setting"]) == ("2", "SL")  # no row for it in the table: as written
+    asta = next(e.meta for e in events if e.recording == "AstaZero/ASta_040719_platoon5")
+    assert asta == {"acc": "1", "distance_setting": "SHORTEST", "follower_make": "Audi", "follower_vehicle": "Audi A6"}
+
+
+def test_meta_round_trips_through_the_store_and_a_version_1_store_still_reads(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from editfollower.data import store
+
+    events = load_unit(write(tmp_path / "a.csv", platoon()), Criteria())
+    assert events[0].meta["follower_make"] == "Audi"
+    path = store.write_events(tmp_path / "e.parquet", events)
+    assert store.read_events(path) == events  # every field, meta included
+    table = store.events_to_table(events).drop_columns(["meta"])
+    stamp = dict(table.schema.metadata)
+    stamp[b"editfollower.schema_version"] = b"1"
+    pq.write_table(table.replace_schema_metadata(stamp), tmp_path / "v1.parquet")
+    old = store.read_events(tmp_path / "v1.parquet")
+    assert [e.meta for e in old] == [{}, {}]
+    assert [(e.event_id, e.gap.tobytes()) for e in old] == [(e.event_id, e.gap.tobytes()) for e in events]
+    bad = store.events_to_table(events).set_column(
+        len(store.SCHEMA) - 1, pa.field("meta", pa.string(), nullable=False), pa.array(["[1]", "{}"])
+    )
+    pq.write_table(bad, tmp_path / "bad.parquet")
+    with pytest.raises(DataError, match="meta cell is not a JSON object"):
+        store.read_events(tmp_path / "bad.parquet")

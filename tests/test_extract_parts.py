@@ -175,6 +175,6 @@ def test_a_directory_that_is_not_a_finished_parts_store_is_refused(tmp_path):
     with pytest.raises(DataError, match="has not finished"):
         store.read_metadata(tmp_path)
     manifest = tmp_path / "_editfollower.json"
-    manifest.write_text(manifest.read_text().replace('"schema_version": 1', '"schema_version": 99'))
+    manifest.write_text(manifest.read_text().replace('"schema_version": 2', '"schema_version": 99'))
     with pytest.raises(DataError, match="parts directory of schema version 99"):
         store.read_events(tmp_path)

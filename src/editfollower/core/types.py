@@ -35,6 +35,8 @@ class Event:
         follower_length, leader_length: vehicle lengths [m], NaN when unknown.
         follower_class, leader_class: vehicle classes (``"Car"``, ``"Truck"``...), empty when unknown.
         leader_type: how the leader is driven where the source says (FHWA: ``"HV"`` or ``"ACC"``).
+        meta: more facts the source records per event, str -> str, sorted by key (OpenACC: ``acc``,
+            ``distance_setting``, ``follower_make``...); empty when the source has none.
     """
 
     event_id: str
@@ -54,6 +56,7 @@ class Event:
     follower_class: str = ""
     leader_class: str = ""
     leader_type: str = ""
+    meta: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         n = len(self.gap)
@@ -73,6 +76,10 @@ class Event:
             raise DataError(f"event {self.event_id}: dt must be a positive number of seconds, got {self.dt}")
         for name in ("recording", "follower_id", "leader_id"):
             object.__setattr__(self, name, str(getattr(self, name)))
+        meta = self.meta or {}
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in meta.items()):
+            raise DataError(f"event {self.event_id}: meta must map str to str, got {meta!r}")
+        object.__setattr__(self, "meta", dict(sorted(meta.items())))  # one order: equal events, equal stores
 
     @property
     def n_samples(self) -> int:
@@ -121,6 +128,7 @@ def event_key(event: Event) -> tuple:
         event.follower_class,
         event.leader_class,
         event.leader_type,
+        tuple(event.meta.items()),
     )
     return scalars + arrays
 

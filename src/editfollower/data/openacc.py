@@ -36,7 +36,9 @@ whose files share names stay apart.
 Where ``Driver{i}`` columns exist, the leader's driver is a run key, so each event has one ``leader_type``
 (``"HV"`` for ``Human``, ``"ACC"``). Vehicle lengths come from the specification sheet where it names the vehicle
 (NaN otherwise; a sheet that cannot be read leaves them NaN unless ``gap="positions"`` needs them, which is then
-an error); accelerations are not recorded (NaN).
+an error); accelerations are not recorded (NaN). ``meta`` keeps the run's ``acc`` and ``distance_setting`` (in an
+``SL`` run, ``L`` for the vehicles the ZalaZone lookup table beside it names, else ``S``) and the follower's name
+and make (:func:`~editfollower.data.openacc_vehicles.event_meta`).
 
 Invalid samples: an empty or NaN ``Speed``/``IVS``/position cell of either vehicle (a vehicle without a fix
 leaves its cells blank) breaks a run, and so does a missing time step. A speed a little below 0 (Doppler noise,
@@ -71,11 +73,20 @@ import pyarrow.csv as pacsv
 from editfollower.core.errors import DataError
 from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs, list_files, require_finite
-from editfollower.data.openacc_sheets import name_key, read_lengths
+from editfollower.data.openacc_vehicles import (
+    event_meta,
+    name_key,
+    position_distance,
+    position_kind,
+    read_lengths,
+    read_long_setting,
+    step_distance,
+    vehicle_ids,
+    vehicle_names,
+)
 from editfollower.data.plausibility import check_events, check_plausible, speed_along_travel
 
 DT = 0.1  # [s] every OpenACC campaign is resampled to 10 Hz
-EARTH_RADIUS = 6_371_000.0  # [m]
 MAX_METADATA_LINES = 200
 COLUMN = re.compile(r"^(speed|ivs|e|n|u|lat|lon|alt|driver)(\d+)$", re.IGNORECASE)
 CANONICAL = {"speed": "Speed", "ivs": "IVS", "e": "E", "n": "N", "u": "U", "lat": "Lat", "lon": "Lon", "alt": "Alt",
@@ -269,49 +280,6 @@ def recorded_vehicles(columns: dict[str, np.ndarray], path: Path) -> list[int]:
     return vehicles
 
 
-def position_kind(columns: dict[str, np.ndarray], i: int) -> str:
-    """``"EN"`` or ``"LatLon"``: which positions vehicle ``i`` has (E/N preferred); ``""`` for none."""
-    if f"E{i}" in columns and f"N{i}" in columns:
-        return "EN"
-    if f"Lat{i}" in columns and f"Lon{i}" in columns:
-        return "LatLon"
-    return ""
-
-
-def lat_lon_radians(columns: dict[str, np.ndarray], i: int) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) latitude and longitude of vehicle ``i`` [rad]: the notes say radians; degrees are unmistakable."""
-    lat, lon = columns[f"Lat{i}"], columns[f"Lon{i}"]
-    finite = lat[np.isfinite(lat)]
-    if finite.size and np.abs(finite).max() > np.pi / 2:
-        return np.radians(lat), np.radians(lon)
-    return lat, lon
-
-
-def step_distance(columns: dict[str, np.ndarray], i: int) -> np.ndarray | None:
-    """(N-1,) distance [m] vehicle ``i`` covers between consecutive rows, from E/N or Lat/Lon; None without."""
-    kind = position_kind(columns, i)
-    if kind == "EN":
-        return np.hypot(np.diff(columns[f"E{i}"]), np.diff(columns[f"N{i}"]))
-    if kind == "LatLon":
-        lat, lon = lat_lon_radians(columns, i)
-        north = np.diff(lat) * EARTH_RADIUS
-        east = np.diff(lon) * EARTH_RADIUS * np.cos(lat[:-1])
-        return np.hypot(north, east)
-    return None
-
-
-def position_distance(columns: dict[str, np.ndarray], a: int, b: int) -> np.ndarray:
-    """(N,) distance [m] between the positions of vehicles ``a`` and ``b`` (same kind of positions), NaN where
-    either has no fix."""
-    if position_kind(columns, a) == "EN":
-        return np.hypot(columns[f"E{a}"] - columns[f"E{b}"], columns[f"N{a}"] - columns[f"N{b}"])
-    lat_a, lon_a = lat_lon_radians(columns, a)
-    lat_b, lon_b = lat_lon_radians(columns, b)
-    north = (lat_a - lat_b) * EARTH_RADIUS  # local plane: vehicles tens of metres apart
-    east = (lon_a - lon_b) * EARTH_RADIUS * np.cos((lat_a + lat_b) / 2)
-    return np.hypot(north, east)
-
-
 def check_speed_matches_positions(
     columns: dict[str, np.ndarray], vehicles: list[int], step: np.ndarray, path: Path
 ) -> None:
@@ -377,18 +345,6 @@ def drop_blank_rows(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return columns if not blank.any() else {name: values[~blank] for name, values in columns.items()}
 
 
-def vehicle_names(metadata: dict[str, list[str]], highest: int) -> list[str]:
-    """Name of each vehicle 1..``highest`` from ``Vehicle_order`` (``""`` each when it lists fewer names)."""
-    names = next((values for key, values in metadata.items() if key.lower() == "vehicle_order"), [])
-    return names[:highest] if len(names) >= highest else [""] * highest
-
-
-def vehicle_ids(names: list[str]) -> list[str]:
-    """Id of each vehicle 1..n: its number, plus its name (made safe for ids) when it has one."""
-    safe = [re.sub(r"[^A-Za-z0-9.]+", "_", name).strip("_") for name in names]
-    return [f"{i}_{name}" if name else str(i) for i, name in enumerate(safe, start=1)]
-
-
 def vehicle_lengths(path: Path, names: list[str], strict: bool) -> dict[int, float]:
     """Length [m] of each named vehicle 1..n that the specification sheets beside ``path`` list.
 
@@ -396,10 +352,7 @@ def vehicle_lengths(path: Path, names: list[str], strict: bool) -> dict[int, flo
         strict: raise where no sheet gives lengths (``gap="positions"`` needs them); otherwise a missing or
             unreadable sheet just leaves the lengths unknown.
     """
-    try:
-        sheets = sorted(p for p in path.parent.iterdir() if classify(p) == SPEC_SHEET and p.is_file())
-    except OSError:  # an unlistable folder has no sheet we could read
-        sheets = []
+    sheets = side_files(path, SPEC_SHEET)
     known: dict[str, float] = {}
     for sheet in sheets:
         try:
@@ -416,6 +369,20 @@ def vehicle_lengths(path: Path, names: list[str], strict: bool) -> dict[int, flo
         )
     keys = [name_key(name) for name in names]
     return {i: known[key] for i, key in enumerate(keys, start=1) if key and key in known}
+
+
+def side_files(path: Path, kind: str) -> list[Path]:
+    """The files beside ``path`` that :func:`classify` calls ``kind``, sorted (none in an unlistable folder)."""
+    try:
+        return sorted(p for p in path.parent.iterdir() if classify(p) == kind and p.is_file())
+    except OSError:
+        return []
+
+
+def long_setting_vehicles(path: Path) -> set[str] | None:
+    """The long-setting vehicles of run ``path`` by the lookup table beside it, None where no table names it."""
+    runs = {stem: keys for table in side_files(path, LOOKUP_TABLE) for stem, keys in read_long_setting(table).items()}
+    return runs.get(path.stem)
 
 
 def platoon_pairs(
@@ -503,6 +470,7 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
     ids = vehicle_ids(names)
     uses_positions = any(source == "positions" for _, _, source in pairs)
     lengths = vehicle_lengths(path, names, strict=uses_positions)
+    long_setting = long_setting_vehicles(path)
     max_samples = 0 if criteria.require_valid else round(max_fill / DT)
     events = []
     for lead, follow, source in pairs:
@@ -535,6 +503,7 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
                     follower_length=lengths.get(follow, math.nan),
                     leader_length=lengths.get(lead, math.nan),
                     leader_type=leader_type,
+                    meta=event_meta(metadata, names[follow - 1], long_setting),
                 )
             )
     check_events(path, events)

@@ -38,7 +38,9 @@ from editfollower.data.common import Criteria
 from editfollower.data.plausibility import check_event_fields, check_events
 
 SCHEMA_NAME = "editfollower.events"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2 adds the ``meta`` column
+#: versions this reader reads: a version 1 store (no ``meta``) reads as events with empty ``meta``
+READABLE_VERSIONS = (1, 2)
 ARRAY_FIELDS = ("gap", "v_follower", "v_leader", "a_follower", "a_leader")
 STRING_FIELDS = (
     "event_id",
@@ -56,6 +58,7 @@ SCHEMA = pa.schema(
     [pa.field(name, pa.string(), nullable=False) for name in STRING_FIELDS]
     + [pa.field(name, pa.float64(), nullable=False) for name in FLOAT_FIELDS]
     + [pa.field(name, pa.large_list(pa.float64()), nullable=False) for name in ARRAY_FIELDS]
+    + [pa.field("meta", pa.string(), nullable=False)]  # a JSON object of str -> str, "{}" for none
 )
 
 PARTS_SCHEMA_NAME = "editfollower.event-parts"
@@ -79,6 +82,7 @@ def events_to_table(events: Sequence[Event], metadata: dict[str, Any] | None = N
     for name in ARRAY_FIELDS:
         values = np.concatenate([getattr(e, name) for e in events]) if events else np.zeros(0)
         columns[name] = pa.LargeListArray.from_arrays(offsets, pa.array(values, pa.float64()))
+    columns["meta"] = pa.array([json.dumps(e.meta, sort_keys=True) for e in events], pa.string())
     stamp = {
         "schema": SCHEMA_NAME,
         "schema_version": str(SCHEMA_VERSION),
@@ -199,11 +203,20 @@ def _decode(table: pa.Table) -> list[Event]:
         values = column.values.to_numpy(zero_copy_only=False)
         arrays[name] = [values[offsets[i] : offsets[i + 1]].copy() for i in range(n)]
     events = []
+    metas = [_decode_meta(text) for text in table.column("meta").to_pylist()] if "meta" in table.column_names else None
     for i in range(n):
         fields = {name: scalars[name][i] for name in scalars}
         fields.update({name: arrays[name][i] for name in ARRAY_FIELDS})
-        events.append(Event(**fields))
+        events.append(Event(**fields, meta=metas[i] if metas else {}))
     return events
+
+
+def _decode_meta(text: str) -> dict[str, str]:
+    """One ``meta`` cell: a JSON object of str -> str (a ValueError otherwise, which the reader reports)."""
+    meta = json.loads(text)
+    if not isinstance(meta, dict) or not all(isinstance(v, str) for v in meta.values()):
+        raise ValueError(f"a meta cell is not a JSON object of strings: {text[:80]!r}")
+    return meta
 
 
 def read_event_ids(path: str | Path) -> list[str]:
@@ -235,16 +248,17 @@ def _check_schema(path: str | Path, schema: pa.Schema) -> dict[str, str]:
     stamp = {k.decode()[len("editfollower.") :]: v.decode() for k, v in raw.items() if k.startswith(b"editfollower.")}
     if stamp.get("schema") != SCHEMA_NAME:
         raise SchemaError("not an editfollower event store (no editfollower schema stamp)", path)
-    if stamp.get("schema_version") != str(SCHEMA_VERSION):
+    if stamp.get("schema_version") not in [str(v) for v in READABLE_VERSIONS]:
         raise SchemaError(
-            f"event store of schema version {stamp.get('schema_version')}, this editfollower reads version "
-            f"{SCHEMA_VERSION}: re-extract the events with this version",
+            f"event store of schema version {stamp.get('schema_version')}, this editfollower reads version(s) "
+            f"{', '.join(map(str, READABLE_VERSIONS))}: re-extract the events with this version",
             path,
         )
-    missing = [f.name for f in SCHEMA if f.name not in schema.names]
+    expected_fields = [f for f in SCHEMA if f.name != "meta" or stamp["schema_version"] != "1"]
+    missing = [f.name for f in expected_fields if f.name not in schema.names]
     if missing:
         raise SchemaError(f"event store lacks column(s) {', '.join(missing)}", path)
-    for expected in SCHEMA:
+    for expected in expected_fields:
         found = schema.field(expected.name).type
         if found != expected.type:
             raise SchemaError(f"column {expected.name} is of type {found}, the event store's is {expected.type}", path)
@@ -292,10 +306,10 @@ def read_manifest(directory: str | Path, complete: bool = False) -> dict[str, An
         raise DataError(f"cannot read the parts manifest ({error})", path) from None
     if not isinstance(manifest, dict) or manifest.get("schema") != PARTS_SCHEMA_NAME:
         raise SchemaError("not an editfollower parts manifest", path)
-    if manifest.get("schema_version") != SCHEMA_VERSION:
+    if manifest.get("schema_version") not in READABLE_VERSIONS:
         raise SchemaError(
-            f"parts directory of schema version {manifest.get('schema_version')}, this editfollower reads version "
-            f"{SCHEMA_VERSION}: re-extract the events with this version",
+            f"parts directory of schema version {manifest.get('schema_version')}, this editfollower reads version(s) "
+            f"{', '.join(map(str, READABLE_VERSIONS))}: re-extract the events with this version",
             directory,
         )
     _check_manifest(path, manifest)
