@@ -584,3 +584,25 @@ def test_meta_round_trips_through_the_store_and_a_version_1_store_still_reads(tm
     pq.write_table(bad, tmp_path / "bad.parquet")
     with pytest.raises(DataError, match="meta cell is not a JSON object"):
         store.read_events(tmp_path / "bad.parquet")
+
+
+def test_a_zipped_campaign_reads_as_its_folder_and_names_files_inside_the_archive(tmp_path):
+    import zipfile
+
+    root = release(tmp_path / "OpenACC")
+    (root / "ZalaZone" / "handling_part21.csv").write_bytes(b"")
+    archive = tmp_path / "ZalaZone.zip"
+    with zipfile.ZipFile(archive, "w") as zipped:
+        for path in sorted((root / "ZalaZone").iterdir()):
+            zipped.write(path, f"ZalaZone/{path.name}")
+    from_folder = extract_events("openacc", root / "ZalaZone", progress=False)
+    from_zip = extract_events("openacc", archive, progress=False)
+    assert from_zip.events == from_folder.events  # bit-identical, ids and recordings included
+    assert {e.recording for e in from_zip.events} == {"ZalaZone/dynamic_part1", "ZalaZone/handling_part12"}
+    named = {s.file: (s.kind, s.reason) for s in from_zip.skipped}
+    empty = f"{archive}/ZalaZone/handling_part21.csv"
+    assert named[empty] == ("data error", f"{empty}: empty file (0 bytes)")
+    assert named[f"{archive}/ZalaZone/Veh_specifications.csv"][0] == "not data"
+    (tmp_path / "broken.zip").write_bytes(b"PK\x03\x04 not really")
+    with pytest.raises(DataError, match="broken.zip: cannot read as a zip archive"):
+        extract_events("openacc", tmp_path / "broken.zip", progress=False)

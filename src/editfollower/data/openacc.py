@@ -75,6 +75,7 @@ from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs, list_files, require_finite
 from editfollower.data.openacc_vehicles import (
     event_meta,
+    expand_zip,
     name_key,
     position_distance,
     position_kind,
@@ -171,6 +172,12 @@ def check_options(options: dict) -> None:
     max_fill = options.get("max_fill", 1.0)
     if isinstance(max_fill, bool) or not isinstance(max_fill, int | float) or not 0 <= max_fill < math.inf:
         raise DataError(f"option max_fill must be a number of seconds >= 0, got {max_fill!r}")
+
+
+def expand(path: Path) -> Path:
+    """The local folder that stands for the input ``path``: a ``.zip`` release unpacked (the driver reads the
+    folder and names the files inside the archive), anything else as it is."""
+    return expand_zip(path) if path.is_file() and path.suffix.lower() == ".zip" else path
 
 
 def no_events_hint(criteria: Criteria, options: dict) -> str:

@@ -5,9 +5,13 @@ long-setting vehicles and the per-event facts (``meta``)."""
 
 from __future__ import annotations
 
+import atexit
 import csv
 import math
 import re
+import shutil
+import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -165,3 +169,27 @@ def event_meta(metadata: dict[str, list[str]], name: str, long_setting: set[str]
         setting = "L" if name_key(name) in long_setting else "S"
     meta["distance_setting"] = setting
     return {key: value for key, value in meta.items() if value}
+
+
+MAX_ARCHIVE_BYTES = 8 << 30  # [bytes] uncompressed: a whole OpenACC release is a few GB; more is a zip bomb
+
+
+def expand_zip(archive: Path) -> Path:
+    """A ``.zip`` release (a campaign folder zipped, as the JRC and its mirrors ship it) unpacked into a new
+    temporary folder, removed when the process exits: ``<new folder>/<zip stem>``, holding the members (files at
+    the archive's top thus sit in a folder named like the archive, their campaign).
+
+    Raises:
+        DataError: not a readable zip, or one that unpacks to more than :data:`MAX_ARCHIVE_BYTES`.
+    """
+    try:
+        with zipfile.ZipFile(archive) as zipped:
+            size = sum(member.file_size for member in zipped.infolist())
+            if size > MAX_ARCHIVE_BYTES:
+                raise DataError(f"the archive unpacks to {size / 2**30:.1f} GiB, more than a release holds", archive)
+            folder = Path(tempfile.mkdtemp(prefix="editfollower-zip-"))
+            atexit.register(shutil.rmtree, folder, ignore_errors=True)
+            zipped.extractall(folder / archive.stem)  # extractall drops ".." and absolute member names
+    except (zipfile.BadZipFile, OSError, EOFError) as error:
+        raise DataError(f"cannot read as a zip archive ({error})", archive) from None
+    return folder / archive.stem

@@ -19,6 +19,8 @@ and optionally:
 - ``SKIP_DUPLICATES = True``: a local unit whose files hold the same bytes as an earlier unit's is set aside as a
   duplicate (listed, not a problem) rather than extracted twice; for sources whose ids come from the file's place
   (OpenACC), where a copy would otherwise give a second set of events.
+- ``expand(path: Path) -> Path``: a local folder standing for the input (OpenACC: a ``.zip`` release unpacked);
+  the driver discovers in it and names each file as ``<input>/<path inside>``.
 - ``unit_files(unit: Path) -> list[Path]``: every file one unit reads (default: the unit alone); what is copied
   when the input is on object storage (a HighD recording reads two meta files beside its tracks).
 """

@@ -81,18 +81,20 @@ def plan_units(source: str, path: str | Path, module: ModuleType) -> tuple[list[
     """
     if is_uri(path):
         return _plan_remote(source, str(path), module)
-    root = Path(path)
+    given = Path(path)
+    root = module.expand(given) if hasattr(module, "expand") else given  # an archive: a local folder for it
     units = module.discover(root)
     base = root if root.is_dir() else root.parent
     tasks: list[UnitTask] = []
     ignored: list[Skipped] = []
     for unit in units:
+        key = unit.relative_to(base).as_posix() if unit.is_relative_to(base) else unit.name
+        display = str(unit) if root == given else f"{given}/{key}"  # inside an archive: named by the archive
         note = non_data_note(module, unit) if root.is_dir() else None
         if note:
-            ignored.append(Skipped(str(unit), NOT_DATA, note))
+            ignored.append(Skipped(display, NOT_DATA, note))
             continue
-        key = unit.relative_to(base).as_posix() if unit.is_relative_to(base) else unit.name
-        tasks.append(UnitTask(source, len(tasks), key, str(unit), str(unit)))
+        tasks.append(UnitTask(source, len(tasks), key, str(unit), display))
     _require_data(tasks, ignored, path)
     if not getattr(module, "SKIP_DUPLICATES", False):
         return tasks, ignored
@@ -177,8 +179,14 @@ def run_unit(task: UnitTask, criteria: Criteria, options: dict[str, Any]) -> Uni
     """Extract one unit; every exception becomes part of the result, so one file never stops the others."""
     try:
         module = loader_module(task.source)
-        if task.remote is None:
+        if task.remote is None and task.display == task.path:
             return UnitResult(task.index, events=module.load_unit(Path(task.path), criteria, **options))
+        if task.remote is None:  # a file unpacked from an archive: messages name it inside the archive
+            try:
+                return UnitResult(task.index, events=module.load_unit(Path(task.path), criteria, **options))
+            except Exception as error:
+                error.args = tuple(str(a).replace(task.path, task.display) for a in error.args)
+                raise
         with tempfile.TemporaryDirectory(prefix="editfollower-fetch-") as local:
             try:
                 fetch(task.remote, task.fetch, Path(local), task.display)
