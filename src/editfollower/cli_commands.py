@@ -91,12 +91,18 @@ def _resolve_path(source: str, path: str) -> Path | str:
     if is_uri(path):
         return path
     if path == "bundled":
-        candidates = [d for d in BUNDLED.values() if d.source == source]
+        candidates = [d for d in BUNDLED.values() if d.source == source and not d.store]
         if not candidates:
-            raise EditFollowerError(f"no bundled dataset for source {source!r}; bundled: {', '.join(BUNDLED)}")
+            raise EditFollowerError(f"no bundled raw dataset for source {source!r}; bundled: {', '.join(BUNDLED)}")
         return candidates[0].path
     if path.startswith("bundled:"):
-        return bundled(path.split(":", 1)[1]).path
+        dataset = bundled(path.split(":", 1)[1])
+        if dataset.store:
+            raise EditFollowerError(
+                f"{path} is an event store already (extracted from the {dataset.source} files): give it where an "
+                "event store is asked (train, evaluate, info, benchmark...), not to extract"
+            )
+        return dataset.path
     return Path(path)
 
 
@@ -109,7 +115,8 @@ def cmd_datasets(args: argparse.Namespace) -> int:
     for d in BUNDLED.values():
         files = [p for p in d.path.rglob("*.csv") if p.name != "index.csv"]
         size = sum(p.stat().st_size for p in d.path.rglob("*") if p.is_file()) / 1e6
-        print(f"  {d.name:8s} source={d.source:8s} {len(files)} files, {size:.1f} MB, {d.license}")
+        what = f"an event store (bundled:{d.name} where a store is asked)" if d.store else f"{len(files)} files"
+        print(f"  {d.name:8s} source={d.source:8s} {what}, {size:.1f} MB, {d.license}")
         print(f"           {d.description}")
         print(f"           {d.path}")
     print("Sources with loaders: " + ", ".join(SOURCES))
@@ -166,15 +173,14 @@ def _extract(
 
 def cmd_info(args: argparse.Namespace) -> int:
     """Print and plot a summary of an event store."""
-    from editfollower.data.store import read_events
     from editfollower.data.summary import format_summary, plot_summary, summarize
 
-    store = Path(args.events)
+    store = Path(args.events.replace(":", "_"))  # bundled:NAME -> bundled_NAME_summary.png
     png = Path(args.png) if args.png else store.with_name(store.stem + "_summary.png")
     for output in [png, *([args.json] if args.json else [])]:
         check_output(output)
     check_outputs_apart([png, *([args.json] if args.json else [])], [store])
-    events = read_events(args.events)
+    events = _read_store(args.events)
     summary = summarize(events, seed=args.seed)
     print(format_summary(summary, title=f"{args.events}: {len(events)} events"))
     plot_summary(summary, png, title=f"{store.name}: {len(events)} car-following events")
@@ -344,14 +350,18 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def _read_store(path: str) -> list:
-    """Events of an event store; ``bundled`` reads the bundled FHWA events (as ``extract fhwa bundled`` would)."""
-    if path == "bundled":
+    """Events of an event store; ``bundled`` reads the bundled FHWA events (as ``extract fhwa bundled`` would),
+    ``bundled:NAME`` a bundled dataset (its shipped store, or its raw files extracted)."""
+    from editfollower.data.store import read_events
+
+    if path == "bundled" or path.startswith("bundled:"):
         from editfollower.bundled import bundled
         from editfollower.data import load_events
 
-        return load_events("fhwa", bundled("fhwa").path, progress=False)
-    from editfollower.data.store import read_events
-
+        dataset = bundled("fhwa" if path == "bundled" else path.split(":", 1)[1])
+        if dataset.store:
+            return read_events(dataset.path / dataset.store)
+        return load_events(dataset.source, dataset.path, progress=False)
     return read_events(path)
 
 

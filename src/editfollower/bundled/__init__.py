@@ -16,7 +16,9 @@ class BundledDataset:
         source: the loader that reads it.
         folder: folder inside this package.
         description: one line for ``editfollower datasets``.
-        license: its license (the LICENSE and NOTICE.md files travel with it).
+        license: its license (the LICENSE or copyright.txt and NOTICE.md files travel with it).
+        store: for a dataset shipped as an event store already extracted, its file name inside ``folder``
+            (read with :func:`editfollower.data.store.read_events`); ``""`` for raw files a loader reads.
     """
 
     name: str
@@ -24,6 +26,7 @@ class BundledDataset:
     folder: str
     description: str
     license: str
+    store: str = ""
 
     @property
     def path(self) -> Path:
@@ -39,6 +42,15 @@ BUNDLED: dict[str, BundledDataset] = {
         description="FHWA To-21-426 car-following pairs, 10 Hz: humans behind human-driven (HV/) and "
         "ACC-equipped (CAV/) leaders",
         license="Apache-2.0",
+    ),
+    "zalazone": BundledDataset(
+        name="zalazone",
+        source="openacc",
+        folder="openacc-zalazone",
+        description="JRC OpenACC ZalaZone campaign, 10 Hz: 10 commercial ACC cars in platoons, S/M/L time-gap "
+        "settings (an event store: meta holds acc, distance_setting, follower make)",
+        license="CC-BY-4.0",
+        store="events.parquet",
     ),
 }
 
