@@ -606,3 +606,14 @@ def test_a_zipped_campaign_reads_as_its_folder_and_names_files_inside_the_archiv
     (tmp_path / "broken.zip").write_bytes(b"PK\x03\x04 not really")
     with pytest.raises(DataError, match="broken.zip: cannot read as a zip archive"):
         extract_events("openacc", tmp_path / "broken.zip", progress=False)
+
+
+def test_a_campaign_folder_given_as_a_uri_gives_the_local_ids(tmp_path):
+    campaign = tmp_path / "Casale"
+    campaign.mkdir()
+    write(campaign / "part4.csv", platoon())
+    (campaign / "part5.csv").write_bytes(b"")
+    local = extract_events("openacc", campaign, progress=False)
+    remote = extract_events("openacc", campaign.as_uri(), progress=False)
+    assert remote.events == local.events and {e.recording for e in remote.events} == {"Casale/part4"}
+    assert [s.reason for s in remote.problems] == [f"{campaign.as_uri()}/part5.csv: empty file (0 bytes)"]

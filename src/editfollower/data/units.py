@@ -12,7 +12,7 @@ import hashlib
 import tempfile
 import traceback
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from types import ModuleType
 from typing import Any
 
@@ -188,11 +188,14 @@ def run_unit(task: UnitTask, criteria: Criteria, options: dict[str, Any]) -> Uni
                 error.args = tuple(str(a).replace(task.path, task.display) for a in error.args)
                 raise
         with tempfile.TemporaryDirectory(prefix="editfollower-fetch-") as local:
+            # under a folder named like the remote one: a loader that reads the file's folder name (OpenACC's
+            # campaign) sees the same name as for a local copy, never the temporary one's
+            folder = Path(local) / (PurePosixPath(task.remote.base).name or "input")
             try:
-                fetch(task.remote, task.fetch, Path(local), task.display)
-                events = module.load_unit(Path(local) / task.path, criteria, **options)
+                fetch(task.remote, task.fetch, folder, task.display)
+                events = module.load_unit(folder / task.path, criteria, **options)
             except Exception as error:  # name the remote file, not the temporary copy
-                error.args = tuple(str(a).replace(local, task.remote.display_root) for a in error.args)
+                error.args = tuple(str(a).replace(str(folder), task.remote.display_root) for a in error.args)
                 raise
         return UnitResult(task.index, events=events)
     except MissingDependencyError as error:
