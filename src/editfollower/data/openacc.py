@@ -30,11 +30,15 @@ Pairs whose vehicles the sheet does not list are left out.
 
 Ids: ``follower_id`` and ``leader_id`` are the vehicle numbers (``"2"``), followed by the vehicle's name from the
 ``Vehicle_order`` metadata line when that line names at least as many vehicles as the highest number
-(``"2_Tesla_Model_3"``); the line may list more names than ``Number_of_vehicles``. ``recording`` is the file stem.
+(``"2_Tesla_Model_3"``); the line may list more names than ``Number_of_vehicles``. ``recording`` is
+``<campaign folder>/<file stem>`` (``ZalaZone/handling_part12``) and the event id starts with it, so campaigns
+whose files share names stay apart.
 Where ``Driver{i}`` columns exist, the leader's driver is a run key, so each event has one ``leader_type``
 (``"HV"`` for ``Human``, ``"ACC"``). Vehicle lengths come from the specification sheet where it names the vehicle
 (NaN otherwise; a sheet that cannot be read leaves them NaN unless ``gap="positions"`` needs them, which is then
-an error); accelerations are not recorded (NaN).
+an error); accelerations are not recorded (NaN). ``meta`` keeps the run's ``acc`` and ``distance_setting`` (in an
+``SL`` run, ``L`` for the vehicles the ZalaZone lookup table beside it names, else ``S``) and the follower's name
+and make (:func:`~editfollower.data.openacc_vehicles.event_meta`).
 
 Invalid samples: an empty or NaN ``Speed``/``IVS``/position cell of either vehicle (a vehicle without a fix
 leaves its cells blank) breaks a run, and so does a missing time step. A speed a little below 0 (Doppler noise,
@@ -49,7 +53,10 @@ plausible m/s and every stored value plausible (:mod:`editfollower.data.plausibi
 the distance the vehicles cover per step must match their speed within a factor of 2 (a speed column in km/h
 moves 3.6 times too fast). A NaN ``Time`` or a time axis off the 0.1 s grid (beyond a tenth of a step: stamps
 that drift in their last digits are on it) is an error, not an invalid sample; rows empty in every column
-(separator-only padding) are skipped.
+(separator-only padding) are skipped. A 0-byte file is refused as an empty file; NUL padding after the last
+complete row (an interrupted copy) is cut off and the rows before it are read. A file with a single vehicle is
+refused as having no leader. A step where the gap jumps (its change departs from the relative speed's by more than
+:data:`GAP_JUMP`, or from the positions' by more than :data:`IVS_POSITION_JUMP`) starts a new run.
 """
 
 from __future__ import annotations
@@ -66,33 +73,44 @@ import pyarrow.csv as pacsv
 from editfollower.core.errors import DataError
 from editfollower.core.types import Event
 from editfollower.data.common import Criteria, find_runs, list_files, require_finite
+from editfollower.data.openacc_vehicles import (
+    event_meta,
+    expand_zip,
+    name_key,
+    position_distance,
+    position_kind,
+    read_lengths,
+    read_long_setting,
+    step_distance,
+    vehicle_ids,
+    vehicle_names,
+)
 from editfollower.data.plausibility import check_events, check_plausible, speed_along_travel
 
 DT = 0.1  # [s] every OpenACC campaign is resampled to 10 Hz
-EARTH_RADIUS = 6_371_000.0  # [m]
 MAX_METADATA_LINES = 200
 COLUMN = re.compile(r"^(speed|ivs|e|n|u|lat|lon|alt|driver)(\d+)$", re.IGNORECASE)
 CANONICAL = {"speed": "Speed", "ivs": "IVS", "e": "E", "n": "N", "u": "U", "lat": "Lat", "lon": "Lon", "alt": "Alt",
              "driver": "Driver"}  # fmt: skip
 LEADER_TYPES = {"human": "HV", "acc": "ACC"}
 SPEED_POSITION_RATIO = (0.5, 2.0)  # accepted range of (distance covered) / (speed * dt)
+GAP_JUMP = 8.0  # [m] per 0.1 s step beyond the relative speed's share: 80 m/s, far above GNSS noise
+#: [m] largest change in one step of (distance between the positions - IVS), which is the two half lengths, a
+#: constant: a larger one is an IVS that jumps where the positions do not
+IVS_POSITION_JUMP = 1.0
 GAP_OPTIONS = ("ivs", "positions")
+#: the extraction sets aside a run whose bytes repeat an earlier run's (a campaign copied twice into a release)
+SKIP_DUPLICATES = True
 
 #: What :func:`classify` answers for a platoon run; every other answer starts with ``"note: "``.
 DATA = "data"
 SPEC_SHEET = "note: vehicle specification sheet"
 DOCUMENTATION = "note: documentation (README or campaign notes)"
 LICENCE = "note: licence or copyright file"
+LOOKUP_TABLE = "note: metadata (lookup table of the long-setting vehicles in mixed-setting runs)"
 NOT_CSV = "note: not a CSV file"
 DOC_SUFFIXES = {".pdf", ".md", ".txt", ".rst", ".html", ".htm", ".doc", ".docx", ".odt", ".rtf"}
 LICENCE_NAME = re.compile(r"^(licen[cs]e|copying|copyright)", re.IGNORECASE)
-
-#: Vehicle lengths a specification sheet may give [m]: a small city car to a long articulated truck. A value
-#: outside means the sheet's unit or column was misread.
-VEHICLE_LENGTH_RANGE = (2.0, 25.0)  # [m]
-LENGTH_UNITS = {"mm": 1000.0, "cm": 100.0, "m": 1.0}  # units per metre
-LENGTH_UNIT = re.compile(r"[(\[]\s*(mm|cm|m)\s*[)\]]", re.IGNORECASE)
-NUMBER = re.compile(r"[-+]?\d+(?:\.\d*)?")
 
 
 def classify(path: str | Path) -> str:
@@ -102,12 +120,15 @@ def classify(path: str | Path) -> str:
         ``"data"``, or one of ``"note: vehicle specification sheet"`` (``*specification*``), ``"note: licence or
         copyright file"`` (``LICENSE*``, ``LICENCE*``, ``COPYING*``, ``copyright*``), ``"note: documentation
         (README or campaign notes)"`` (``README*``, ``*notes*``, ``.pdf``, ``.md``, ``.txt``...) and ``"note: not
-        a CSV file"``. Only the name is read, so damaged runs still classify as data (and fail to load).
+        a CSV file"``; the ZalaZone lookup table of long-setting vehicles (``Long_setting_vehs_*``) is metadata.
+        Only the name is read, so damaged runs still classify as data (and fail to load).
     """
     name = Path(path).name
     stem, suffix = Path(name).stem.lower(), Path(name).suffix.lower()
     if "specification" in stem:
         return SPEC_SHEET
+    if stem.startswith("long_setting") or stem.startswith("long setting"):
+        return LOOKUP_TABLE
     if LICENCE_NAME.match(name):
         return LICENCE
     if stem.startswith("readme") or "notes" in stem or suffix in DOC_SUFFIXES:
@@ -123,15 +144,40 @@ def is_data_file(path: str | Path) -> bool:
 
 
 def discover(path: Path) -> list[Path]:
-    """Every OpenACC platoon CSV under ``path`` (or ``path`` itself), without the files that are not runs."""
-    files = list_files(path, ["*.csv"], "OpenACC platoon CSV files")
+    """Every file under ``path`` (or ``path`` itself): the platoon CSVs and the files beside them (notes, sheets,
+    licences, the lookup table), which the extraction sets aside and lists with :func:`classify`'s note.
+
+    Raises:
+        DataError: no such path, or a directory without any platoon CSV.
+    """
+    files = list_files(path, ["*"], "OpenACC platoon CSV files")
     if Path(path).is_file():
         return files
-    runs = [f for f in files if is_data_file(f)]
-    if not runs:
+    files = [f for f in files if not f.name.startswith(".")]  # .DS_Store and the like: not part of a release
+    if not any(is_data_file(f) for f in files):
         notes = ", ".join(sorted({classify(f)[len("note: ") :] for f in files}))
         raise DataError(f"directory holds no OpenACC platoon CSV files, only: {notes}", path)
-    return runs
+    return files
+
+
+def check_options(options: dict) -> None:
+    """Refuse a bad option value once, before any file is read (the driver calls this; so does :func:`load_unit`).
+
+    Raises:
+        DataError: ``gap`` not one of :data:`GAP_OPTIONS`, or ``max_fill`` [s] not a finite number >= 0.
+    """
+    gap = options.get("gap", "ivs")
+    if gap not in GAP_OPTIONS:
+        raise DataError(f"option gap must be one of {', '.join(GAP_OPTIONS)}, got {gap!r}")
+    max_fill = options.get("max_fill", 1.0)
+    if isinstance(max_fill, bool) or not isinstance(max_fill, int | float) or not 0 <= max_fill < math.inf:
+        raise DataError(f"option max_fill must be a number of seconds >= 0, got {max_fill!r}")
+
+
+def expand(path: Path) -> Path:
+    """The local folder that stands for the input ``path``: a ``.zip`` release unpacked (the driver reads the
+    folder and names the files inside the archive), anything else as it is."""
+    return expand_zip(path) if path.is_file() and path.suffix.lower() == ".zip" else path
 
 
 def no_events_hint(criteria: Criteria, options: dict) -> str:
@@ -153,6 +199,8 @@ def split_header(path: Path) -> tuple[dict[str, list[str]], list[str], int]:
     """
     metadata: dict[str, list[str]] = {}
     try:
+        if path.stat().st_size == 0:
+            raise DataError("empty file (0 bytes)", path)
         with open(path, newline="", encoding="utf-8-sig", errors="replace") as file:
             for skip, fields in enumerate(csv.reader(file)):
                 fields = [f.strip() for f in fields]
@@ -168,6 +216,19 @@ def split_header(path: Path) -> tuple[dict[str, list[str]], list[str], int]:
     except (OSError, csv.Error) as error:
         raise DataError(f"cannot read ({error})", path) from None
     raise DataError("no header line starting with Time (not an OpenACC platoon file?)", path)
+
+
+def complete_rows(path: Path) -> bytes:
+    """The file's bytes, cut before NUL padding (an interrupted copy pads with NUL) at the last complete line."""
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise DataError(f"cannot read ({error})", path) from None
+    nul = data.find(b"\x00")
+    if nul < 0:
+        return data
+    end = data.rfind(b"\n", 0, nul)
+    return data[: end + 1] if end >= 0 else b""
 
 
 def read_platoon(path: Path) -> tuple[dict[str, list[str]], dict[str, np.ndarray]]:
@@ -190,11 +251,13 @@ def read_platoon(path: Path) -> tuple[dict[str, list[str]], dict[str, np.ndarray
         if canonical in wanted:
             raise DataError(f"column {name} appears twice in the header", path)
         wanted[canonical] = name
+    if not any(c.startswith("Speed") for c in wanted) and any(n.lower() == "speed" for n in names):
+        raise DataError("no leader: a single-vehicle file (one Speed column, no Speed{i} of a platoon)", path)
     types = {name: pa.string() if canonical.startswith("Driver") else pa.float64() for canonical, name in
              wanted.items()}  # fmt: skip
     try:
         table = pacsv.read_csv(
-            path,
+            pa.BufferReader(complete_rows(path)),
             read_options=pacsv.ReadOptions(skip_rows=skip),
             convert_options=pacsv.ConvertOptions(include_columns=list(wanted.values()), column_types=types),
         )
@@ -219,50 +282,9 @@ def recorded_vehicles(columns: dict[str, np.ndarray], path: Path) -> list[int]:
     vehicles = sorted(int(name[5:]) for name in columns if name.startswith("Speed"))
     if not vehicles:
         raise DataError("missing column(s) Speed1, Speed2 (no Speed{i} columns)", path)
+    if len(vehicles) == 1:
+        raise DataError(f"no leader: only vehicle {vehicles[0]} is recorded (Speed{vehicles[0]})", path)
     return vehicles
-
-
-def position_kind(columns: dict[str, np.ndarray], i: int) -> str:
-    """``"EN"`` or ``"LatLon"``: which positions vehicle ``i`` has (E/N preferred); ``""`` for none."""
-    if f"E{i}" in columns and f"N{i}" in columns:
-        return "EN"
-    if f"Lat{i}" in columns and f"Lon{i}" in columns:
-        return "LatLon"
-    return ""
-
-
-def lat_lon_radians(columns: dict[str, np.ndarray], i: int) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) latitude and longitude of vehicle ``i`` [rad]: the notes say radians; degrees are unmistakable."""
-    lat, lon = columns[f"Lat{i}"], columns[f"Lon{i}"]
-    finite = lat[np.isfinite(lat)]
-    if finite.size and np.abs(finite).max() > np.pi / 2:
-        return np.radians(lat), np.radians(lon)
-    return lat, lon
-
-
-def step_distance(columns: dict[str, np.ndarray], i: int) -> np.ndarray | None:
-    """(N-1,) distance [m] vehicle ``i`` covers between consecutive rows, from E/N or Lat/Lon; None without."""
-    kind = position_kind(columns, i)
-    if kind == "EN":
-        return np.hypot(np.diff(columns[f"E{i}"]), np.diff(columns[f"N{i}"]))
-    if kind == "LatLon":
-        lat, lon = lat_lon_radians(columns, i)
-        north = np.diff(lat) * EARTH_RADIUS
-        east = np.diff(lon) * EARTH_RADIUS * np.cos(lat[:-1])
-        return np.hypot(north, east)
-    return None
-
-
-def position_distance(columns: dict[str, np.ndarray], a: int, b: int) -> np.ndarray:
-    """(N,) distance [m] between the positions of vehicles ``a`` and ``b`` (same kind of positions), NaN where
-    either has no fix."""
-    if position_kind(columns, a) == "EN":
-        return np.hypot(columns[f"E{a}"] - columns[f"E{b}"], columns[f"N{a}"] - columns[f"N{b}"])
-    lat_a, lon_a = lat_lon_radians(columns, a)
-    lat_b, lon_b = lat_lon_radians(columns, b)
-    north = (lat_a - lat_b) * EARTH_RADIUS  # local plane: vehicles tens of metres apart
-    east = (lon_a - lon_b) * EARTH_RADIUS * np.cos((lat_a + lat_b) / 2)
-    return np.hypot(north, east)
 
 
 def check_speed_matches_positions(
@@ -330,75 +352,6 @@ def drop_blank_rows(columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return columns if not blank.any() else {name: values[~blank] for name, values in columns.items()}
 
 
-def vehicle_names(metadata: dict[str, list[str]], highest: int) -> list[str]:
-    """Name of each vehicle 1..``highest`` from ``Vehicle_order`` (``""`` each when it lists fewer names)."""
-    names = next((values for key, values in metadata.items() if key.lower() == "vehicle_order"), [])
-    return names[:highest] if len(names) >= highest else [""] * highest
-
-
-def vehicle_ids(names: list[str]) -> list[str]:
-    """Id of each vehicle 1..n: its number, plus its name (made safe for ids) when it has one."""
-    safe = [re.sub(r"[^A-Za-z0-9.]+", "_", name).strip("_") for name in names]
-    return [f"{i}_{name}" if name else str(i) for i, name in enumerate(safe, start=1)]
-
-
-def name_key(name: str) -> str:
-    """A vehicle name as both files spell it: ``"Audi (A8)"``, ``"AUDI_A8"`` -> ``"audia8"``."""
-    return re.sub(r"[^0-9a-z]", "", name.lower())
-
-
-def units_per_metre(label: str, values: list[float], sheet: Path) -> float:
-    """Units per metre of a length column: from its label (``"Length (mm)"``), else from the values' size."""
-    unit = LENGTH_UNIT.search(label)
-    if unit:
-        return LENGTH_UNITS[unit.group(1).lower()]
-    finite = [v for v in values if math.isfinite(v)]
-    if not finite:
-        raise DataError(f"the {label!r} column holds no number", sheet)
-    typical = float(np.median(finite))
-    return 1000.0 if typical > 1000 else 100.0 if typical > 100 else 1.0  # mm, cm or m for 2-25 m vehicles
-
-
-def read_lengths(sheet: Path) -> dict[str, float]:
-    """Vehicle lengths [m] of one specification sheet, by :func:`name_key` of the vehicle name.
-
-    The sheet has a vehicle per row (names first, a column whose label holds ``length``) or, transposed, a
-    vehicle per column (names in the header, a row whose first cell holds ``length``). Vehicles without a
-    number are left out.
-
-    Raises:
-        DataError: unreadable sheet, no length column, or a length outside :data:`VEHICLE_LENGTH_RANGE`.
-    """
-    try:
-        with open(sheet, newline="", encoding="utf-8-sig", errors="replace") as file:
-            rows = [[cell.strip() for cell in row] for row in csv.reader(file) if any(cell.strip() for cell in row)]
-    except (OSError, csv.Error) as error:
-        raise DataError(f"cannot read the specification sheet ({error})", sheet) from None
-    if not rows:
-        raise DataError("empty specification sheet", sheet)
-    header = rows[0]
-    column = next((k for k, label in enumerate(header) if k > 0 and "length" in label.lower()), None)
-    if column is not None:
-        label, cells = header[column], [(row[0], row[column]) for row in rows[1:] if len(row) > column]
-    else:
-        row = next((r for r in rows[1:] if "length" in r[0].lower()), None)
-        if row is None:
-            raise DataError("specification sheet has no vehicle length column", sheet)
-        label, cells = row[0], list(zip(header[1:], row[1:], strict=False))
-    numbers = [NUMBER.search(value.replace(",", "")) for _, value in cells]
-    values = [float(m.group()) if m else math.nan for m in numbers]
-    per_metre = units_per_metre(label, values, sheet)
-    lengths = {}
-    low, high = VEHICLE_LENGTH_RANGE
-    for (name, _), value in zip(cells, values, strict=True):
-        if not (name and math.isfinite(value)):
-            continue
-        if not low <= value / per_metre <= high:
-            raise DataError(f"vehicle {name!r} is {value / per_metre:.2f} m long by column {label!r}", sheet)
-        lengths.setdefault(name_key(name), value / per_metre)
-    return lengths
-
-
 def vehicle_lengths(path: Path, names: list[str], strict: bool) -> dict[int, float]:
     """Length [m] of each named vehicle 1..n that the specification sheets beside ``path`` list.
 
@@ -406,10 +359,7 @@ def vehicle_lengths(path: Path, names: list[str], strict: bool) -> dict[int, flo
         strict: raise where no sheet gives lengths (``gap="positions"`` needs them); otherwise a missing or
             unreadable sheet just leaves the lengths unknown.
     """
-    try:
-        sheets = sorted(p for p in path.parent.iterdir() if classify(p) == SPEC_SHEET and p.is_file())
-    except OSError:  # an unlistable folder has no sheet we could read
-        sheets = []
+    sheets = side_files(path, SPEC_SHEET)
     known: dict[str, float] = {}
     for sheet in sheets:
         try:
@@ -426,6 +376,20 @@ def vehicle_lengths(path: Path, names: list[str], strict: bool) -> dict[int, flo
         )
     keys = [name_key(name) for name in names]
     return {i: known[key] for i, key in enumerate(keys, start=1) if key and key in known}
+
+
+def side_files(path: Path, kind: str) -> list[Path]:
+    """The files beside ``path`` that :func:`classify` calls ``kind``, sorted (none in an unlistable folder)."""
+    try:
+        return sorted(p for p in path.parent.iterdir() if classify(p) == kind and p.is_file())
+    except OSError:
+        return []
+
+
+def long_setting_vehicles(path: Path) -> set[str] | None:
+    """The long-setting vehicles of run ``path`` by the lookup table beside it, None where no table names it."""
+    runs = {stem: keys for table in side_files(path, LOOKUP_TABLE) for stem, keys in read_long_setting(table).items()}
+    return runs.get(path.stem)
 
 
 def platoon_pairs(
@@ -503,21 +467,23 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
     Raises:
         DataError: a file that is not a platoon run, or a damaged one (the message names the file).
     """
-    if gap not in GAP_OPTIONS:
-        raise DataError(f"option gap must be one of {', '.join(GAP_OPTIONS)}, got {gap!r}")
+    check_options({"max_fill": max_fill, "gap": gap})
     if not is_data_file(path):
         raise DataError(f"{classify(path)[len('note: ') :]}, not an OpenACC platoon run", path)
     metadata, c, frame, vehicles = read_run(path)
+    recording = run_name(path)
     pairs = platoon_pairs(c, vehicles, gap, path)
     names = vehicle_names(metadata, vehicles[-1])
     ids = vehicle_ids(names)
     uses_positions = any(source == "positions" for _, _, source in pairs)
     lengths = vehicle_lengths(path, names, strict=uses_positions)
+    long_setting = long_setting_vehicles(path)
     max_samples = 0 if criteria.require_valid else round(max_fill / DT)
     events = []
     for lead, follow, source in pairs:
-        if source == "ivs":
+        if source == "ivs":  # the whole column: a corrupt value must not hide in a run too short to keep
             raw_gap = c[f"IVS{lead}"]
+            check_plausible(path, gap=raw_gap, what=f"column IVS{lead}")
         elif lead in lengths and follow in lengths:
             raw_gap = position_distance(c, lead, follow) - 0.5 * (lengths[lead] + lengths[follow])
         else:
@@ -525,13 +491,15 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
         arrays = [fill_short_gaps(x, frame, max_samples) for x in (raw_gap, c[f"Speed{follow}"], c[f"Speed{lead}"])]
         driver = c.get(f"Driver{lead}")
         marker = "positions/" if source == "positions" else ""
-        for start, stop, leader_type in pair_runs(arrays, frame, driver, criteria):
+        both = source == "ivs" and position_kind(c, lead) and position_kind(c, lead) == position_kind(c, follow)
+        centre = position_distance(c, lead, follow) if both else None
+        for start, stop, leader_type in pair_runs(arrays, frame, driver, criteria, centre):
             rows = slice(start, stop)
             events.append(
                 Event(
-                    event_id=f"openacc/{path.stem}/{ids[follow - 1]}-{ids[lead - 1]}/{marker}{frame[start]}",
+                    event_id=f"openacc/{recording}/{ids[follow - 1]}-{ids[lead - 1]}/{marker}{frame[start]}",
                     source="openacc",
-                    recording=path.stem,
+                    recording=recording,
                     follower_id=ids[follow - 1],
                     leader_id=ids[lead - 1],
                     dt=DT,
@@ -542,14 +510,46 @@ def load_unit(path: Path, criteria: Criteria, *, max_fill: float = 1.0, gap: str
                     follower_length=lengths.get(follow, math.nan),
                     leader_length=lengths.get(lead, math.nan),
                     leader_type=leader_type,
+                    meta=event_meta(metadata, names[follow - 1], long_setting),
                 )
             )
     check_events(path, events)
     return events
 
 
+def run_name(path: Path) -> str:
+    """``<campaign>/<stem>``: the campaign folder keeps runs of two campaigns apart (``Casale/part4.csv`` and
+    ``JRC_low_speed/part4.csv``); a file with no folder above it is just its stem."""
+    campaign = path.parent.name
+    return f"{campaign}/{path.stem}" if campaign else path.stem
+
+
+def jump_segments(arrays: list[np.ndarray], frame: np.ndarray, centre: np.ndarray | None) -> np.ndarray:
+    """(N,) int64 segment number of each row, one more after each step where a pair's gap jumps: its change
+    departs from the relative speed's by more than :data:`GAP_JUMP`, or from the positions' by more than
+    :data:`IVS_POSITION_JUMP`.
+
+    Args:
+        arrays: (N,) gap [m], follower speed [m/s], leader speed [m/s].
+        frame: (N,) time step index.
+        centre: (N,) distance between the two vehicles' positions [m] where the gap is IVS and both have
+            positions, else None.
+    """
+    gap, v_follower, v_leader = arrays
+    closing = (v_leader - v_follower) * DT
+    with np.errstate(invalid="ignore"):  # NaN steps are no jump: NaN samples break runs anyway
+        jump = np.abs(np.diff(gap) - (closing[:-1] + closing[1:]) / 2) > GAP_JUMP
+        if centre is not None:
+            jump |= np.abs(np.diff(centre - gap)) > IVS_POSITION_JUMP
+    return np.concatenate([[0], np.cumsum(jump & (np.diff(frame) == 1))])
+
+
 def pair_runs(
-    arrays: list[np.ndarray], frame: np.ndarray, driver: np.ndarray | None, criteria: Criteria
+    arrays: list[np.ndarray],
+    frame: np.ndarray,
+    driver: np.ndarray | None,
+    criteria: Criteria,
+    centre: np.ndarray | None = None,
 ) -> list[tuple[int, int, str]]:
     """``(start, stop, leader_type)`` of each run of one pair.
 
@@ -557,11 +557,14 @@ def pair_runs(
         arrays: (N,) gap [m], follower speed [m/s], leader speed [m/s] of the pair.
         frame: (N,) time step index.
         driver: (N,) the leader's ``Driver`` cells, or None: a driver change starts a new run.
+        centre: (N,) distance between the positions [m], or None (:func:`jump_segments`): a jump of the gap
+            starts a new run.
     """
     gap, v_follower, v_leader = arrays
+    segment = jump_segments(arrays, frame, centre)
     with np.errstate(invalid="ignore"):
         ok = (gap > criteria.min_gap) & (v_follower >= 0) & (v_leader >= 0)  # False at NaN
-    keys = [] if driver is None else [np.unique(driver, return_inverse=True)[1].reshape(-1)]
+    keys = [segment] if driver is None else [segment, np.unique(driver, return_inverse=True)[1].reshape(-1)]
     runs = []
     for start, stop in find_runs(frame, keys, ok, criteria.min_samples(DT)):
         leader_type = "" if driver is None else LEADER_TYPES.get(driver[start].lower(), driver[start])
